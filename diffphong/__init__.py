@@ -1,0 +1,18 @@
+"""diffphong: a differentiable renderer for the Phong illumination model, in JAX.
+
+The public API is what this module exports.
+"""
+
+from .errors import DiffphongError
+from .images import read_image, write_image
+from .raster import Capacities, Fragments
+from .render import rasterize, render, shade_fragments
+from .scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject, load_scene,
+                    save_scene, scene_from_dict, scene_to_dict)
+
+__all__ = [
+    "Camera", "Capacities", "DiffphongError", "Fragments", "Light", "Material", "Mesh", "Raster",
+    "Scene", "SceneObject", "load_scene", "rasterize", "read_image", "render", "save_scene",
+    "scene_from_dict", "scene_to_dict", "shade_fragments", "write_image",
+]
+__version__ = "0.1.0"

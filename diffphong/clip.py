@@ -1,0 +1,77 @@
+"""Clipping against the near and far planes, with fixed array shapes.
+
+A triangle is clipped as a polygon (Sutherland-Hodgman) first against `depth >= near`, then
+against `depth <= far`: at most 5 vertices, fanned into at most 3 triangles ("pieces"). Every
+face therefore owns 3 piece slots, with a validity mask, so shapes never depend on the camera.
+Each piece vertex carries its barycentric coordinates in the *original* face, so clipping
+changes what is drawn but never how it is shaded. Differentiable in the vertex positions and
+the camera (intersection points are linear in the vertices).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+PIECES_PER_FACE = 3
+
+
+class Pieces(eqx.Module):
+    """Clipped triangles: piece p = k * F + f is the k-th piece of face f.
+
+    view: (P, 3, 3) view-space (x, y, depth) of the piece's vertices.
+    bary: (P, 3, 3) row i = barycentric coordinates, in the original face, of piece vertex i.
+    valid: (P,) the piece exists (the clipped polygon has enough vertices).
+    face: (P,) index of the original face.
+    """
+    view: Float[Array, "P 3 3"]
+    bary: Float[Array, "P 3 3"]
+    valid: Bool[Array, " P"]
+    face: Int[Array, " P"]
+
+
+def _clip_polygon(points: Array, count: Array, signed: Array) -> tuple[Array, Array]:
+    """Clips polygons (F, M, C) with `count` vertices to `signed >= 0` (signed: (F, M)).
+
+    Edge i runs from vertex i to vertex (i + 1) mod count. Per edge: emit the start vertex if it
+    is inside, then the crossing point if the edge crosses the plane. Returns (F, M + 1, C).
+    """
+    num, m, _ = points.shape
+    i = jnp.arange(m)
+    nxt = jnp.where(i[None, :] + 1 < count[:, None], i[None, :] + 1, 0)
+    b = jnp.take_along_axis(points, nxt[..., None], axis=1)
+    db = jnp.take_along_axis(signed, nxt, axis=1)
+    da = signed
+    edge = i[None, :] < count[:, None]
+    a_in, b_in = da >= 0, db >= 0
+    emit_a = edge & a_in
+    emit_x = edge & (a_in != b_in)
+    crossing_den = jnp.where(emit_x, da - db, 1.0)
+    t = jnp.where(emit_x, da / crossing_den, 0.0)
+    x = points + t[..., None] * (b - points)
+    n_emit = emit_a.astype(jnp.int32) + emit_x.astype(jnp.int32)
+    start = jnp.cumsum(n_emit, axis=1) - n_emit
+    rows = jnp.broadcast_to(jnp.arange(num)[:, None], (num, m))
+    drop = m + 1  # an out-of-range slot: scatters there are dropped
+    out = jnp.zeros((num, m + 1, points.shape[2]), points.dtype)
+    out = out.at[rows, jnp.where(emit_a, start, drop)].set(points, mode="drop")
+    out = out.at[rows, jnp.where(emit_x, start + emit_a, drop)].set(x, mode="drop")
+    return out, jnp.sum(n_emit, axis=1)
+
+
+def clip_faces(view_triangles: Float[Array, "F 3 3"], near: Array, far: Array) -> Pieces:
+    """Clips view-space triangles (x, y, depth) to near <= depth <= far."""
+    num = view_triangles.shape[0]
+    eye3 = jnp.broadcast_to(jnp.eye(3, dtype=view_triangles.dtype), (num, 3, 3))
+    poly = jnp.concatenate([view_triangles, eye3], axis=-1)  # (F, 3, 6)
+    count = jnp.full((num,), 3, jnp.int32)
+    poly, count = _clip_polygon(poly, count, poly[..., 2] - near)
+    poly, count = _clip_polygon(poly, count, far - poly[..., 2])  # (F, 5, 6)
+    fans = jnp.array([[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+    tris = poly[:, fans]  # (F, 3, 3, 6)
+    valid = count[:, None] >= jnp.arange(3)[None, :] + 3  # (F, 3)
+    tris = jnp.swapaxes(tris, 0, 1).reshape(PIECES_PER_FACE * num, 3, 6)
+    valid = jnp.swapaxes(valid, 0, 1).reshape(-1)
+    face = jnp.tile(jnp.arange(num, dtype=jnp.int32), PIECES_PER_FACE)
+    return Pieces(view=tris[..., :3], bary=tris[..., 3:], valid=valid, face=face)

@@ -1,0 +1,360 @@
+"""Scene pytrees, and loading and saving the JSON scene format of SCENE_FORMAT.md.
+
+Every floating-point number of a scene file is an array leaf of `Scene`, so `jax.grad`
+reaches all of them and changing a value never recompiles. What fixes array shapes or code
+paths (image size, projection, shading, raster mode, faces per pixel, mesh connectivity) is
+static: it is part of the pytree structure, so a change there is a new compiled function.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .errors import DiffphongError
+
+PROJECTIONS = ("perspective", "orthographic")
+SHADINGS = ("phong", "gouraud", "flat")
+RASTER_MODES = ("hard", "soft")
+FREE_NAMES = ("ambient", "diffuse", "specular", "shininess", "attenuation_k",
+              "light_position", "light_intensity", "ambient_light")
+
+
+class StaticArray:
+    """A read-only NumPy array that is hashable, so that it can live in a pytree's structure.
+
+    Face indices are integers: as leaves they would break `jax.grad` over a whole Scene, and a
+    different mesh is a different compiled function anyway.
+    """
+
+    def __init__(self, array):
+        self.array = np.array(array)
+        self.array.flags.writeable = False
+        digest = hashlib.blake2b(self.array.tobytes(), digest_size=16).hexdigest()
+        self._key = (self.array.shape, str(self.array.dtype), digest)
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, StaticArray) and self._key == other._key
+
+    def __repr__(self):
+        return f"StaticArray(shape={self.array.shape}, dtype={self.array.dtype})"
+
+
+def _float(x) -> Array:
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+class Material(eqx.Module):
+    """Phong material: `ambient`, `diffuse`, `specular` reflectances (linear RGB) and `shininess`."""
+    ambient: Float[Array, "3"]
+    diffuse: Float[Array, "3"]
+    specular: Float[Array, "3"]
+    shininess: Float[Array, ""]
+
+
+class Mesh(eqx.Module):
+    """Triangle mesh in world space. `normals` is None where the file has none (they are then
+    computed from the vertices at render time, so they follow vertex gradients)."""
+    vertices: Float[Array, "V 3"]
+    normals: Float[Array, "V 3"] | None
+    faces: StaticArray = eqx.field(static=True)
+    path: str = eqx.field(static=True, default="")
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.array.shape[0])
+
+
+class SceneObject(eqx.Module):
+    mesh: Mesh
+    material: Material
+
+
+class Light(eqx.Module):
+    """Point light: `position` (world space) and `intensity` (linear RGB)."""
+    position: Float[Array, "3"]
+    intensity: Float[Array, "3"]
+
+
+class Camera(eqx.Module):
+    """Look-at camera (world space). `fov_y_deg` is used by perspective, `ortho_height` by
+    orthographic projection; both are always present so that every scene has the same leaves."""
+    eye: Float[Array, "3"]
+    target: Float[Array, "3"]
+    up: Float[Array, "3"]
+    fov_y_deg: Float[Array, ""]
+    ortho_height: Float[Array, ""]
+    near: Float[Array, ""]
+    far: Float[Array, ""]
+    projection: str = eqx.field(static=True, default="perspective")
+
+
+class Raster(eqx.Module):
+    """Rasterization settings: `sigma` and `gamma` are leaves (anneal them without recompiling);
+    the mode and the number of faces per pixel fix code and shapes, so they are static."""
+    sigma: Float[Array, ""]
+    gamma: Float[Array, ""]
+    mode: str = eqx.field(static=True, default="hard")
+    faces_per_pixel: int = eqx.field(static=True, default=8)
+
+
+class Scene(eqx.Module):
+    """A whole scene as a pytree; see SCENE_FORMAT.md for the meaning of every field."""
+    background: Float[Array, "3"]
+    camera: Camera
+    ambient_light: Float[Array, "3"]
+    lights: tuple[Light, ...]
+    attenuation_k: Float[Array, ""] | None
+    raster: Raster
+    objects: tuple[SceneObject, ...]
+    width: int = eqx.field(static=True, default=320)
+    height: int = eqx.field(static=True, default=240)
+    shading: str = eqx.field(static=True, default="phong")
+    cull_backfaces: bool = eqx.field(static=True, default=True)
+    path: str = eqx.field(static=True, default="")
+
+    @property
+    def num_faces(self) -> int:
+        return sum(o.mesh.num_faces for o in self.objects)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+class _Fields:
+    """Reads typed values out of a JSON object, naming the file and the dotted field on error."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def fail(self, field: str, message: str):
+        raise DiffphongError(f"{self.path}: {field}: {message}")
+
+    def obj(self, data, field):
+        if not isinstance(data, dict):
+            self.fail(field, f"expected an object, got {_short(data)}")
+        return data
+
+    def number(self, value, field, *, lo=None, hi=None, lo_open=False, hi_open=False):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(field, f"expected a number, got {_short(value)}")
+        v = float(value)
+        if not math.isfinite(v):
+            self.fail(field, f"{value} is not finite")
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            self.fail(field, f"{v:g} must be {'>' if lo_open else '>='} {lo:g}"
+                      + (f" and {'<' if hi_open else '<='} {hi:g}" if hi is not None else ""))
+        if hi is not None and (v > hi or (hi_open and v == hi)):
+            self.fail(field, f"{v:g} must be {'<' if hi_open else '<='} {hi:g}")
+        return v
+
+    def triple(self, value, field, *, lo=None):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = [value] * 3
+        if not isinstance(value, (list, tuple)) or len(value) != 3:
+            self.fail(field, f"expected 3 numbers (or one for a grey triple), got {_short(value)}")
+        return [self.number(v, f"{field}[{i}]", lo=lo) for i, v in enumerate(value)]
+
+    def integer(self, value, field, *, lo):
+        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+            self.fail(field, f"expected an integer >= {lo}, got {_short(value)}")
+        return value
+
+    def choice(self, value, field, allowed):
+        if value not in allowed:
+            self.fail(field, f"{_short(value)} is not one of {', '.join(allowed)}")
+        return value
+
+    def boolean(self, value, field):
+        if not isinstance(value, bool):
+            self.fail(field, f"expected true or false, got {_short(value)}")
+        return value
+
+
+def _short(value) -> str:
+    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Reads a scene file (SCENE_FORMAT.md). Raises `DiffphongError` naming file and field."""
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise DiffphongError(f"{path}: scene file not found") from None
+    except json.JSONDecodeError as exc:
+        raise DiffphongError(f"{path}: not valid JSON: {exc.msg} at line {exc.lineno}, "
+                             f"column {exc.colno}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DiffphongError(f"{path}: cannot read the scene file: {exc}") from None
+    return scene_from_dict(data, path)
+
+
+def scene_from_dict(data: dict[str, Any], path: str = "<scene>") -> Scene:
+    """Builds a Scene from the parsed JSON of a scene file; mesh paths are relative to `path`."""
+    f = _Fields(path)
+    f.obj(data, "scene")
+    image = f.obj(data.get("image", {}), "image")
+    if "width" not in image or "height" not in image:
+        f.fail("image", "needs width and height")
+    width = f.integer(image["width"], "image.width", lo=1)
+    height = f.integer(image["height"], "image.height", lo=1)
+    background = f.triple(image.get("background", 0.0), "image.background")
+
+    camera = _camera_from_dict(f, f.obj(data.get("camera"), "camera"))
+    ambient_light = f.triple(data.get("ambient_light", 0.0), "ambient_light", lo=0.0)
+
+    lights_data = data.get("lights", [])
+    if not isinstance(lights_data, list):
+        f.fail("lights", f"expected a list of lights, got {_short(lights_data)}")
+    lights = []
+    for i, light in enumerate(lights_data):
+        f.obj(light, f"lights[{i}]")
+        if "position" not in light:
+            f.fail(f"lights[{i}].position", "missing")
+        lights.append(Light(position=_float(f.triple(light["position"], f"lights[{i}].position")),
+                            intensity=_float(f.triple(light.get("intensity", 1.0),
+                                                      f"lights[{i}].intensity", lo=0.0))))
+
+    k = data.get("attenuation_k", None)
+    attenuation_k = None if k is None else _float(f.number(k, "attenuation_k", lo=0.0))
+    shading = f.choice(data.get("shading", "phong"), "shading", SHADINGS)
+    cull = f.boolean(data.get("cull_backfaces", True), "cull_backfaces")
+
+    raster = f.obj(data.get("raster", {}), "raster")
+    mode = f.choice(raster.get("mode", "hard"), "raster.mode", RASTER_MODES)
+    sigma = f.number(raster.get("sigma", 1e-4), "raster.sigma", lo=0.0, lo_open=True)
+    gamma = f.number(raster.get("gamma", 1e-4), "raster.gamma", lo=0.0, lo_open=True)
+    fpp = f.integer(raster.get("faces_per_pixel", 8), "raster.faces_per_pixel", lo=1)
+
+    objects_data = data.get("objects")
+    if not isinstance(objects_data, list) or not objects_data:
+        f.fail("objects", "expected a non-empty list of objects")
+    base = os.path.dirname(os.path.abspath(path)) if path != "<scene>" else os.getcwd()
+    objects = tuple(_object_from_dict(f, f.obj(o, f"objects[{i}]"), f"objects[{i}]", base)
+                    for i, o in enumerate(objects_data))
+    return Scene(background=_float(background), camera=camera, ambient_light=_float(ambient_light),
+                 lights=tuple(lights), attenuation_k=attenuation_k,
+                 raster=Raster(sigma=_float(sigma), gamma=_float(gamma), mode=mode,
+                               faces_per_pixel=fpp),
+                 objects=objects, width=width, height=height, shading=shading,
+                 cull_backfaces=cull, path=os.path.abspath(path) if path != "<scene>" else "")
+
+
+def _camera_from_dict(f: _Fields, cam: dict) -> Camera:
+    for key in ("eye", "target"):
+        if key not in cam:
+            f.fail(f"camera.{key}", "missing")
+    eye = np.array(f.triple(cam["eye"], "camera.eye"))
+    target = np.array(f.triple(cam["target"], "camera.target"))
+    up = np.array(f.triple(cam.get("up", [0.0, 1.0, 0.0]), "camera.up"))
+    projection = f.choice(cam.get("projection", "perspective"), "camera.projection", PROJECTIONS)
+    fov = f.number(cam.get("fov_y_deg", 45.0), "camera.fov_y_deg", lo=0.0, hi=180.0,
+                   lo_open=True, hi_open=True)
+    ortho_height = f.number(cam.get("ortho_height", 2.0), "camera.ortho_height", lo=0.0,
+                            lo_open=True)
+    if projection == "orthographic" and "ortho_height" not in cam:
+        f.fail("camera.ortho_height", "required for an orthographic projection")
+    near = f.number(cam.get("near", 0.1), "camera.near", lo=0.0, lo_open=projection == "perspective")
+    far = f.number(cam.get("far", 100.0), "camera.far")
+    if near >= far:
+        f.fail("camera.near", f"near ({near:g}) must be less than far ({far:g})")
+    forward = target - eye
+    norm = np.linalg.norm(forward)
+    if norm <= 1e-12 * max(1.0, np.linalg.norm(eye)):
+        f.fail("camera.target", f"equals camera.eye {eye.tolist()}: no view direction")
+    if np.linalg.norm(up) == 0.0 or np.linalg.norm(np.cross(forward / norm, up / np.linalg.norm(up))) < 1e-6:
+        f.fail("camera.up", f"{up.tolist()} is parallel to the view direction (or zero)")
+    return Camera(eye=_float(eye), target=_float(target), up=_float(up), fov_y_deg=_float(fov),
+                  ortho_height=_float(ortho_height), near=_float(near), far=_float(far),
+                  projection=projection)
+
+
+def _object_from_dict(f: _Fields, obj: dict, field: str, base: str) -> SceneObject:
+    from .mesh import load_mesh  # local import: mesh loading pulls in trimesh
+
+    mesh_path = obj.get("mesh")
+    if not isinstance(mesh_path, str) or not mesh_path:
+        f.fail(f"{field}.mesh", f"expected a mesh file path, got {_short(mesh_path)}")
+    full = mesh_path if os.path.isabs(mesh_path) else os.path.join(base, mesh_path)
+    try:
+        data = load_mesh(full)
+    except DiffphongError as exc:
+        raise DiffphongError(f"{f.path}: {field}.mesh: {exc}") from None
+    mat = f.obj(obj.get("material", {}), f"{field}.material")
+    material = Material(
+        ambient=_float(f.triple(mat.get("ambient", 0.0), f"{field}.material.ambient", lo=0.0)),
+        diffuse=_float(f.triple(mat.get("diffuse", 0.0), f"{field}.material.diffuse", lo=0.0)),
+        specular=_float(f.triple(mat.get("specular", 0.0), f"{field}.material.specular", lo=0.0)),
+        shininess=_float(f.number(mat.get("shininess", 1.0), f"{field}.material.shininess",
+                                  lo=0.0, lo_open=True)))
+    mesh = Mesh(vertices=_float(data.vertices),
+                normals=None if data.normals is None else _float(data.normals),
+                faces=StaticArray(np.asarray(data.faces, np.int32)), path=os.path.abspath(full))
+    return SceneObject(mesh=mesh, material=material)
+
+
+# ----------------------------------------------------------------------------- saving
+
+
+def _list(x) -> list[float] | float:
+    value = np.asarray(x, dtype=np.float64)
+    return float(value) if value.ndim == 0 else [float(v) for v in value]
+
+
+def scene_to_dict(scene: Scene, folder: str | None = None) -> dict[str, Any]:
+    """The JSON form of `scene`; mesh paths are written relative to `folder` when given."""
+    cam = scene.camera
+    camera = {"eye": _list(cam.eye), "target": _list(cam.target), "up": _list(cam.up),
+              "projection": cam.projection, "fov_y_deg": _list(cam.fov_y_deg),
+              "ortho_height": _list(cam.ortho_height), "near": _list(cam.near),
+              "far": _list(cam.far)}
+    objects = []
+    for obj in scene.objects:
+        mesh_path = obj.mesh.path
+        if folder is not None and mesh_path:
+            mesh_path = os.path.relpath(mesh_path, os.path.abspath(folder))
+        m = obj.material
+        objects.append({"mesh": mesh_path,
+                        "material": {"ambient": _list(m.ambient), "diffuse": _list(m.diffuse),
+                                     "specular": _list(m.specular),
+                                     "shininess": _list(m.shininess)}})
+    return {
+        "image": {"width": scene.width, "height": scene.height,
+                  "background": _list(scene.background)},
+        "camera": camera,
+        "ambient_light": _list(scene.ambient_light),
+        "lights": [{"position": _list(l.position), "intensity": _list(l.intensity)}
+                   for l in scene.lights],
+        "attenuation_k": None if scene.attenuation_k is None else _list(scene.attenuation_k),
+        "shading": scene.shading,
+        "cull_backfaces": scene.cull_backfaces,
+        "raster": {"mode": scene.raster.mode, "sigma": _list(scene.raster.sigma),
+                   "gamma": _list(scene.raster.gamma),
+                   "faces_per_pixel": scene.raster.faces_per_pixel},
+        "objects": objects,
+    }
+
+
+def save_scene(scene: Scene, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> None:
+    """Writes `scene` as a scene file (atomically); `extra` adds top-level sections (e.g. "fit")."""
+    from .atomic import atomic_write_json
+
+    path = os.fspath(path)
+    data = scene_to_dict(scene, os.path.dirname(os.path.abspath(path)))
+    if extra:
+        data.update(extra)
+    atomic_write_json(path, data)

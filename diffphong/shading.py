@@ -1,0 +1,113 @@
+"""The Phong model with distance attenuation, and the flat / Gouraud / per-pixel modes.
+
+All inputs are world space. Everything here is differentiable in the material, the lights,
+k, the ambient light, the camera and the vertices.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .camera import view_direction
+from .numerics import safe_norm, safe_normalize, safe_pow
+from .raster import Fragments
+from .scene import Scene
+
+#: d + k is kept at least this large, so that a light on the surface with k = 0 stays finite
+MIN_DISTANCE = 1e-6
+
+
+class Geometry(eqx.Module):
+    """The scene's meshes concatenated (world space). Index arrays are constants, no gradient."""
+    vertices: Float[Array, "V 3"]
+    vertex_normals: Float[Array, "V 3"]
+    faces: Int[Array, "F 3"]
+    face_object: Int[Array, " F"]
+    vertex_object: Int[Array, " V"]
+
+
+def face_normals_unnormalized(vertices: Array, faces: Array) -> Array:
+    v = vertices[faces]
+    return jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+
+
+def computed_vertex_normals(vertices: Array, faces: Array) -> Array:
+    """Normalized sum of the unnormalized normals of the faces sharing each vertex."""
+    fn = face_normals_unnormalized(vertices, faces)
+    acc = jnp.zeros_like(vertices).at[faces.reshape(-1)].add(jnp.repeat(fn, 3, axis=0))
+    return safe_normalize(acc)
+
+
+def scene_geometry(scene: Scene) -> Geometry:
+    verts, normals, faces, face_obj, vert_obj = [], [], [], [], []
+    offset = 0
+    for i, obj in enumerate(scene.objects):
+        mesh = obj.mesh
+        f = jnp.asarray(mesh.faces.array, jnp.int32)
+        n = mesh.normals if mesh.normals is not None else computed_vertex_normals(mesh.vertices, f)
+        verts.append(mesh.vertices)
+        normals.append(safe_normalize(n))
+        faces.append(f + offset)
+        face_obj.append(np.full(mesh.faces.array.shape[0], i, np.int32))
+        vert_obj.append(np.full(mesh.vertices.shape[0], i, np.int32))
+        offset += mesh.vertices.shape[0]
+    return Geometry(vertices=jnp.concatenate(verts), vertex_normals=jnp.concatenate(normals),
+                    faces=jnp.concatenate(faces), face_object=jnp.asarray(np.concatenate(face_obj)),
+                    vertex_object=jnp.asarray(np.concatenate(vert_obj)))
+
+
+def _material_arrays(scene: Scene, object_index: Array):
+    """Per-point ambient, diffuse, specular (..., 3) and shininess (...) of the given objects."""
+    mats = [o.material for o in scene.objects]
+    if len(mats) == 1:
+        m = mats[0]
+        shape = object_index.shape
+        return (jnp.broadcast_to(m.ambient, shape + (3,)), jnp.broadcast_to(m.diffuse, shape + (3,)),
+                jnp.broadcast_to(m.specular, shape + (3,)), jnp.broadcast_to(m.shininess, shape))
+    stack = lambda name: jnp.stack([getattr(m, name) for m in mats])[object_index]
+    return stack("ambient"), stack("diffuse"), stack("specular"), stack("shininess")
+
+
+def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_index: Array) -> Array:
+    """The attenuated Phong model of SCENE_FORMAT.md at points (..., 3) with unit normals and V."""
+    ambient, diffuse, specular, shininess = _material_arrays(scene, object_index)
+    colour = scene.ambient_light * ambient
+    for light in scene.lights:
+        to_light = light.position - points
+        d = safe_norm(to_light, keepdims=True)
+        l_dir = safe_normalize(to_light)
+        n_dot_l = jnp.sum(normals * l_dir, -1, keepdims=True)
+        r = 2.0 * n_dot_l * normals - l_dir
+        r_dot_v = jnp.sum(r * view_dirs, -1, keepdims=True)
+        lit = n_dot_l > 0
+        term = light.intensity * diffuse * jnp.maximum(n_dot_l, 0.0)
+        spec = light.intensity * specular * safe_pow(r_dot_v, shininess[..., None])
+        term = term + jnp.where(lit, spec, 0.0)
+        if scene.attenuation_k is not None:
+            term = term / jnp.maximum(d + scene.attenuation_k, MIN_DISTANCE)
+        colour = colour + term
+    return colour
+
+
+def shade(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W K 3"]:
+    """Colour of every fragment by the scene's shading mode (invalid fragments: arbitrary)."""
+    corners = geometry.faces[fragments.face]  # (H, W, K, 3)
+    obj = geometry.face_object[fragments.face]
+    b = fragments.bary[..., None]
+    if scene.shading == "phong":
+        p = jnp.sum(b * geometry.vertices[corners], -2)
+        n = safe_normalize(jnp.sum(b * geometry.vertex_normals[corners], -2))
+        return phong(scene, p, n, view_direction(scene.camera, p), obj)
+    if scene.shading == "gouraud":
+        v = geometry.vertices
+        vc = phong(scene, v, geometry.vertex_normals, view_direction(scene.camera, v),
+                   geometry.vertex_object)
+        return jnp.sum(b * vc[corners], -2)
+    v = geometry.vertices[geometry.faces]
+    centroid = jnp.mean(v, axis=1)
+    normal = safe_normalize(face_normals_unnormalized(geometry.vertices, geometry.faces))
+    fc = phong(scene, centroid, normal, view_direction(scene.camera, centroid), geometry.face_object)
+    return fc[fragments.face]
