@@ -1,0 +1,1 @@
+"""One module per command of `diffphong`: `add_arguments(parser)` and `run(args) -> int`."""

@@ -1,0 +1,57 @@
+"""`diffphong render SCENE.json -o OUT.exr [--shading MODE] [--width W] [--height H]`."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+from ..errors import DiffphongError
+from ..scene import SHADINGS
+
+
+def add_arguments(p):
+    p.add_argument("scene", help="scene file (JSON, see SCENE_FORMAT.md)")
+    p.add_argument("-o", "--output", required=True,
+                   help="output image (.exr/.hdr/.tif linear, .png/.jpg sRGB)")
+    p.add_argument("--shading", choices=SHADINGS, help="override the scene's shading mode")
+    p.add_argument("--width", type=int, help="override the image width")
+    p.add_argument("--height", type=int, help="override the image height")
+    p.add_argument("--mode", choices=("hard", "soft"), help="override raster.mode")
+
+
+def check_output_path(path: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise DiffphongError(f"{path}: output folder {folder} does not exist")
+
+
+def run(args) -> int:
+    import jax
+
+    from ..images import write_image
+    from ..render import TRACE_COUNTS, render
+    from ..scene import load_scene
+
+    check_output_path(args.output)
+    scene = load_scene(args.scene)
+    for name in ("width", "height"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise DiffphongError(f"--{name}: {value} must be a positive integer")
+    changes = {k: getattr(args, k) for k in ("shading", "width", "height")
+               if getattr(args, k) is not None}
+    scene = dataclasses.replace(scene, **changes) if changes else scene
+    if args.mode:
+        scene = dataclasses.replace(scene, raster=dataclasses.replace(scene.raster, mode=args.mode))
+    traces = TRACE_COUNTS["render"]
+    start = time.perf_counter()
+    image = jax.block_until_ready(render(scene))
+    seconds = time.perf_counter() - start
+    compiled = TRACE_COUNTS["render"] > traces
+    write_image(args.output, image)
+    print(f"rendered {scene.width}x{scene.height}, {scene.num_faces} faces, {scene.shading} "
+          f"shading, {scene.raster.mode} raster in {seconds:.3f} s"
+          f"{' (including compilation)' if compiled else ''} -> {args.output}", file=sys.stderr)
+    return 0
