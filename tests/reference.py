@@ -1,0 +1,448 @@
+"""A brute-force NumPy (float64) renderer written from shared/SCENE_FORMAT.md: the test oracle.
+
+It shares no code with ``diffphong`` on purpose (it parses OBJ itself and applies the page's
+defaults itself), so that a bug can only hide if both sides make it independently. It is
+slow by design: every pixel tests every face.
+
+- ``render_hard``: rays through pixel centres, Moller-Trumbore against every face, depth
+  window [near, far] and back-face culling applied per hit, nearest hit wins.
+- ``render_soft``: SoftRas aggregation over every (near/far-clipped) triangle piece.
+
+Frames: "world" is the scene's frame; "view" has x along r, y along u, looking along -z;
+"screen" is NDC with x multiplied by the aspect ratio (a pixel is 2/height wide both ways).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+BACKGROUND_EPS = 1e-10  # eps of the soft z-buffer's background term
+COVERAGE_MIN = 1e-4  # a soft piece takes part only where its coverage exceeds this
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def triple(value) -> np.ndarray:
+    """A colour / intensity: a triple, or a single number standing for a grey triple."""
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim == 0:
+        return np.full(3, float(array))
+    if array.shape != (3,):
+        raise ValueError(f"expected a number or a triple, got {value!r}")
+    return array
+
+
+def _obj_index(field: str, count: int) -> int:
+    index = int(field)
+    return index - 1 if index > 0 else count + index
+
+
+def load_obj(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Positions (V, 3), triangles (F, 3) and per-corner file normals (F, 3, 3) or None.
+
+    Polygons are fanned (0, i, i+1). Corners without a ``vn`` get NaN normals (filled in
+    from the faces by ``corner_normals``).
+    """
+    positions, normals, faces, normal_ids = [], [], [], []
+    with open(path) as file:
+        for line in file:
+            fields = line.split("#", 1)[0].split()
+            if not fields:
+                continue
+            if fields[0] == "v":
+                positions.append([float(x) for x in fields[1:4]])
+            elif fields[0] == "vn":
+                normals.append([float(x) for x in fields[1:4]])
+            elif fields[0] == "f":
+                corners = [corner.split("/") for corner in fields[1:]]
+                vids = [_obj_index(c[0], len(positions)) for c in corners]
+                nids = [
+                    _obj_index(c[2], len(normals)) if len(c) >= 3 and c[2] else -1
+                    for c in corners
+                ]
+                for i in range(1, len(vids) - 1):
+                    faces.append((vids[0], vids[i], vids[i + 1]))
+                    normal_ids.append((nids[0], nids[i], nids[i + 1]))
+    vertices = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    normal_ids = np.asarray(normal_ids, dtype=np.int64).reshape(-1, 3)
+    if not (normal_ids >= 0).any():
+        return vertices, faces, None
+    table = np.concatenate([np.asarray(normals, dtype=np.float64).reshape(-1, 3),
+                            np.full((1, 3), np.nan)])
+    return vertices, faces, table[normal_ids]  # index -1 picks the NaN row
+
+
+def face_normals_unnormalized(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
+    return np.cross(v1 - v0, v2 - v0)
+
+
+def normalize(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Normalized sum of the unnormalized normals of the faces sharing each vertex."""
+    sums = np.zeros_like(vertices)
+    face_normals = face_normals_unnormalized(vertices, faces)
+    for corner in range(3):
+        np.add.at(sums, faces[:, corner], face_normals)
+    return normalize(sums)
+
+
+def corner_normals(vertices, faces, file_normals) -> np.ndarray:
+    """Unit normal of every face corner (F, 3, 3): the file's where it has one."""
+    computed = vertex_normals(vertices, faces)[faces]
+    if file_normals is None:
+        return computed
+    return np.where(np.isnan(file_normals), computed, normalize(file_normals))
+
+
+@dataclass(frozen=True)
+class Camera:
+    eye: np.ndarray
+    forward: np.ndarray  # f
+    right: np.ndarray  # r
+    up: np.ndarray  # u
+    perspective: bool
+    tan_half_fov: float  # perspective only
+    half_height: float  # orthographic only
+    near: float
+    far: float
+    width: int
+    height: int
+
+    @property
+    def aspect(self) -> float:
+        return self.width / self.height
+
+    def to_view(self, world: np.ndarray) -> np.ndarray:
+        offset = world - self.eye
+        return np.stack([offset @ self.right, offset @ self.up, -(offset @ self.forward)], -1)
+
+    def view_to_screen(self, view: np.ndarray) -> np.ndarray:
+        """View space -> screen space (x_ndc * aspect, y_ndc)."""
+        if self.perspective:
+            scale = (-view[..., 2] * self.tan_half_fov)[..., None]
+        else:
+            scale = self.half_height
+        return view[..., :2] / scale
+
+    def pixel_centres(self) -> np.ndarray:
+        """Screen-space pixel centres, (H, W, 2), row 0 at the top."""
+        j = np.arange(self.width)
+        i = np.arange(self.height)
+        x = (2 * (j + 0.5) / self.width - 1) * self.aspect
+        y = 1 - 2 * (i + 0.5) / self.height
+        return np.stack(np.broadcast_arrays(x[None, :], y[:, None]), -1)
+
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """World-space ray origins and directions (H*W, 3); a direction's f-part is 1, so
+        the ray parameter t of a hit is its depth."""
+        screen = self.pixel_centres().reshape(-1, 2)
+        if self.perspective:
+            sx, sy = screen[:, :1] * self.tan_half_fov, screen[:, 1:] * self.tan_half_fov
+            directions = sx * self.right + sy * self.up + self.forward
+            origins = np.broadcast_to(self.eye, directions.shape)
+        else:
+            sx, sy = screen[:, :1] * self.half_height, screen[:, 1:] * self.half_height
+            origins = self.eye + sx * self.right + sy * self.up
+            directions = np.broadcast_to(self.forward, origins.shape)
+        return origins, directions
+
+
+def parse_camera(camera: dict, image: dict) -> Camera:
+    eye = np.asarray(camera["eye"], dtype=np.float64)
+    target = np.asarray(camera["target"], dtype=np.float64)
+    up = np.asarray(camera.get("up", [0.0, 1.0, 0.0]), dtype=np.float64)
+    forward = normalize(target - eye)
+    right = normalize(np.cross(forward, up))
+    true_up = np.cross(right, forward)
+    perspective = camera.get("projection", "perspective") == "perspective"
+    return Camera(
+        eye=eye, forward=forward, right=right, up=true_up, perspective=perspective,
+        tan_half_fov=math.tan(math.radians(camera["fov_y_deg"]) / 2) if perspective else 0.0,
+        half_height=0.0 if perspective else camera["ortho_height"] / 2,
+        near=float(camera.get("near", 0.1)), far=float(camera.get("far", 100.0)),
+        width=int(image["width"]), height=int(image["height"]),
+    )
+
+
+@dataclass(frozen=True)
+class Scene:
+    """All objects' faces concatenated, with per-face materials."""
+
+    camera: Camera
+    background: np.ndarray
+    ambient_light: np.ndarray
+    light_positions: np.ndarray  # (L, 3)
+    light_intensities: np.ndarray  # (L, 3)
+    attenuation_k: float | None
+    shading: str
+    cull_backfaces: bool
+    triangles: np.ndarray  # (F, 3 corners, 3) world
+    normals: np.ndarray  # (F, 3 corners, 3) unit, world
+    ambient: np.ndarray  # (F, 3)
+    diffuse: np.ndarray  # (F, 3)
+    specular: np.ndarray  # (F, 3)
+    shininess: np.ndarray  # (F,)
+    sigma: float
+    gamma: float
+    faces_per_pixel: int
+
+
+def parse_scene(scene: dict, base_dir) -> Scene:
+    image = scene["image"]
+    triangles, normals, materials = [], [], {"ambient": [], "diffuse": [], "specular": [],
+                                             "shininess": []}
+    for obj in scene["objects"]:
+        vertices, faces, file_normals = load_obj(Path(base_dir) / obj["mesh"])
+        triangles.append(vertices[faces])
+        normals.append(corner_normals(vertices, faces, file_normals))
+        material = obj["material"]
+        for name in ("ambient", "diffuse", "specular"):
+            materials[name].append(np.tile(triple(material[name]), (len(faces), 1)))
+        materials["shininess"].append(np.full(len(faces), float(material["shininess"])))
+    lights = scene.get("lights", [])
+    raster = scene.get("raster", {})
+    k = scene.get("attenuation_k", None)
+    return Scene(
+        camera=parse_camera(scene["camera"], image),
+        background=triple(image.get("background", 0.0)),
+        ambient_light=triple(scene.get("ambient_light", 0.0)),
+        light_positions=np.asarray([l["position"] for l in lights], np.float64).reshape(-1, 3),
+        light_intensities=np.asarray([triple(l["intensity"]) for l in lights]).reshape(-1, 3),
+        attenuation_k=None if k is None else float(k),
+        shading=scene.get("shading", "phong"),
+        cull_backfaces=bool(scene.get("cull_backfaces", True)),
+        triangles=np.concatenate(triangles),
+        normals=np.concatenate(normals),
+        **{name: np.concatenate(values) for name, values in materials.items()},
+        sigma=float(raster.get("sigma", 1e-4)),
+        gamma=float(raster.get("gamma", 1e-4)),
+        faces_per_pixel=int(raster.get("faces_per_pixel", 8)),
+    )
+
+
+# --------------------------------------------------------------------------- shading
+
+
+def phong_model(scene: Scene, points, normals, face_ids) -> np.ndarray:
+    """The page's Phong model at world points (N, 3) with unit normals (N, 3)."""
+    camera = scene.camera
+    if camera.perspective:
+        view_dirs = normalize(camera.eye - points)
+    else:
+        view_dirs = np.broadcast_to(-camera.forward, points.shape)
+    specular, shininess = scene.specular[face_ids], scene.shininess[face_ids][:, None]
+    colour = scene.ambient_light * scene.ambient[face_ids]
+    for position, intensity in zip(scene.light_positions, scene.light_intensities):
+        to_light = position - points
+        distance = np.linalg.norm(to_light, axis=-1, keepdims=True)
+        light_dirs = to_light / distance
+        n_dot_l = np.sum(normals * light_dirs, -1, keepdims=True)
+        reflected = 2 * n_dot_l * normals - light_dirs
+        r_dot_v = np.maximum(np.sum(reflected * view_dirs, -1, keepdims=True), 0.0)
+        diffuse = scene.diffuse[face_ids] * np.maximum(n_dot_l, 0.0)
+        spec = np.where(n_dot_l > 0, specular * r_dot_v**shininess, 0.0)
+        divisor = 1.0 if scene.attenuation_k is None else distance + scene.attenuation_k
+        colour = colour + intensity * (diffuse + spec) / divisor
+    return colour
+
+
+def shade(scene: Scene, face_ids: np.ndarray, barycentrics: np.ndarray) -> np.ndarray:
+    """Colour of the points of original faces ``face_ids`` (N,) at world-space
+    barycentrics (N, 3), in the scene's shading mode."""
+    corners = scene.triangles[face_ids]  # (N, 3, 3)
+    if scene.shading == "phong":
+        points = np.einsum("nc,ncx->nx", barycentrics, corners)
+        normals = normalize(np.einsum("nc,ncx->nx", barycentrics, scene.normals[face_ids]))
+        return phong_model(scene, points, normals, face_ids)
+    if scene.shading == "gouraud":
+        n = len(face_ids)
+        corner_colours = phong_model(
+            scene, corners.reshape(-1, 3), scene.normals[face_ids].reshape(-1, 3),
+            np.repeat(face_ids, 3)).reshape(n, 3, 3)
+        return np.einsum("nc,ncx->nx", barycentrics, corner_colours)
+    if scene.shading == "flat":
+        centroids = corners.mean(axis=1)
+        face_normal = normalize(np.cross(corners[:, 1] - corners[:, 0],
+                                         corners[:, 2] - corners[:, 0]))
+        return phong_model(scene, centroids, face_normal, face_ids)
+    raise ValueError(f"unknown shading {scene.shading!r}")
+
+
+def drawn_faces(scene: Scene) -> np.ndarray:
+    """Mask (F,) of the faces that culling keeps (by the original face's orientation)."""
+    if not scene.cull_backfaces:
+        return np.ones(len(scene.triangles), dtype=bool)
+    tri = scene.triangles
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    camera = scene.camera
+    if camera.perspective:
+        return np.sum(normal * (camera.eye - tri[:, 0]), -1) > 0
+    return normal @ (-camera.forward) > 0
+
+
+# --------------------------------------------------------------------------- hard mode
+
+
+def _intersect(origins, directions, triangles, near, far):
+    """Moller-Trumbore of rays (R, 3) against triangles (F, 3, 3): nearest face (R,) (-1
+    where none), and the hit's barycentrics (R, 3). Hits outside [near, far] are ignored."""
+    v0, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    d = directions[:, None, :]
+    pvec = np.cross(d, e2[None])
+    det = np.sum(e1[None] * pvec, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / det
+        tvec = origins[:, None, :] - v0[None]
+        b1 = np.sum(tvec * pvec, -1) * inv_det
+        qvec = np.cross(tvec, e1[None])
+        b2 = np.sum(d * qvec, -1) * inv_det
+        t = np.sum(e2[None] * qvec, -1) * inv_det
+        hit = (det != 0) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t >= near) & (t <= far)
+    t = np.where(hit, t, np.inf)
+    nearest = np.argmin(t, axis=1)  # ties: the lowest face index
+    rows = np.arange(len(origins))
+    found = hit[rows, nearest]
+    u, v = b1[rows, nearest], b2[rows, nearest]
+    return np.where(found, nearest, -1), np.stack([1 - u - v, u, v], -1)
+
+
+def render_hard(scene_dict: dict, base_dir, chunk: int = 1024) -> np.ndarray:
+    """The scene ray-cast at pixel centres: (H, W, 3) float64."""
+    scene = parse_scene(scene_dict, base_dir)
+    camera = scene.camera
+    face_index = np.flatnonzero(drawn_faces(scene))
+    triangles = scene.triangles[face_index]
+    origins, directions = camera.rays()
+    image = np.tile(scene.background, (len(origins), 1))
+    for start in range(0, len(origins), chunk):
+        rows = slice(start, start + chunk)
+        nearest, barycentrics = _intersect(origins[rows], directions[rows], triangles,
+                                           camera.near, camera.far)
+        found = nearest >= 0
+        if found.any():
+            image[rows][found] = shade(scene, face_index[nearest[found]], barycentrics[found])
+    return image.reshape(camera.height, camera.width, 3)
+
+
+# --------------------------------------------------------------------------- soft mode
+
+
+def _clip_plane(points, barys, inside, depth, plane):
+    """One Sutherland-Hodgman pass; ``depth`` gives each point's depth."""
+    out_points, out_barys = [], []
+    n = len(points)
+    for i in range(n):
+        a, b = i, (i + 1) % n
+        if inside(points[a]):
+            out_points.append(points[a])
+            out_barys.append(barys[a])
+        if inside(points[a]) != inside(points[b]):
+            t = (plane - depth(points[a])) / (depth(points[b]) - depth(points[a]))
+            out_points.append(points[a] + t * (points[b] - points[a]))
+            out_barys.append(barys[a] + t * (barys[b] - barys[a]))
+    return out_points, out_barys
+
+
+def clip_triangle(view_corners: np.ndarray, near: float, far: float):
+    """Near then far clip of a view-space triangle, fanned: a list of (view (3, 3),
+    original-face barycentrics (3, 3)) pieces."""
+    depth = lambda p: -p[2]
+    points, barys = list(view_corners), list(np.eye(3))
+    points, barys = _clip_plane(points, barys, lambda p: depth(p) >= near, depth, near)
+    points, barys = _clip_plane(points, barys, lambda p: depth(p) <= far, depth, far)
+    return [(np.stack([points[0], points[i], points[i + 1]]),
+             np.stack([barys[0], barys[i], barys[i + 1]])) for i in range(1, len(points) - 1)]
+
+
+def soft_pieces(scene: Scene):
+    """The drawn triangles: view corners (P, 3, 3), original barycentrics (P, 3, 3) and
+    original face index (P,)."""
+    camera = scene.camera
+    views, barys, faces = [], [], []
+    for face in np.flatnonzero(drawn_faces(scene)):
+        for view, bary in clip_triangle(camera.to_view(scene.triangles[face]),
+                                        camera.near, camera.far):
+            views.append(view)
+            barys.append(bary)
+            faces.append(face)
+    return (np.asarray(views).reshape(-1, 3, 3), np.asarray(barys).reshape(-1, 3, 3),
+            np.asarray(faces, dtype=np.int64))
+
+
+def _cross2(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _segment_distance_squared(p, a, b):
+    """Squared distance from points p (N, 1, 2) to segments ab (1, P, 2) -> (N, P)."""
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
+    closest = a + t[..., None] * ab
+    return np.sum((p - closest) ** 2, -1)
+
+
+def _sigmoid(x):
+    e = np.exp(-np.abs(x))
+    return np.where(x >= 0, 1 / (1 + e), e / (1 + e))
+
+
+def render_soft(scene_dict: dict, base_dir, chunk: int = 256) -> np.ndarray:
+    """SoftRas aggregation over every drawn (clipped) triangle piece: (H, W, 3) float64."""
+    scene = parse_scene(scene_dict, base_dir)
+    camera = scene.camera
+    views, piece_barys, piece_faces = soft_pieces(scene)
+    screen = camera.view_to_screen(views)  # (P, 3, 2)
+    depths = -views[..., 2]  # (P, 3)
+    area = _cross2(screen[:, 1] - screen[:, 0], screen[:, 2] - screen[:, 0])
+    keep = area != 0  # a zero-area piece has no inside and no barycentrics
+    screen, depths, area = screen[keep], depths[keep], area[keep]
+    piece_barys, piece_faces = piece_barys[keep], piece_faces[keep]
+    pixels = camera.pixel_centres().reshape(-1, 2)
+    image = np.tile(scene.background, (len(pixels), 1))
+    if len(screen) == 0:
+        return image.reshape(camera.height, camera.width, 3)
+    K, gamma = scene.faces_per_pixel, scene.gamma
+    for start in range(0, len(pixels), chunk):
+        p = pixels[start:start + chunk, None, :]  # (N, 1, 2)
+        s0, s1, s2 = screen[None, :, 0], screen[None, :, 1], screen[None, :, 2]
+        w = np.stack([_cross2(s1 - p, s2 - p), _cross2(s2 - p, s0 - p),
+                      _cross2(s0 - p, s1 - p)], -1) / area[None, :, None]  # (N, P, 3)
+        inside = np.all(w >= 0, -1)
+        d2 = np.minimum(np.minimum(_segment_distance_squared(p, s0, s1),
+                                   _segment_distance_squared(p, s1, s2)),
+                        _segment_distance_squared(p, s2, s0))
+        coverage = _sigmoid(np.where(inside, 1.0, -1.0) * d2 / scene.sigma)
+        clipped = np.maximum(w, 0.0)
+        clipped = clipped / clipped.sum(-1, keepdims=True)
+        if camera.perspective:
+            clipped = clipped / depths[None]
+            clipped = clipped / clipped.sum(-1, keepdims=True)
+        z = np.sum(clipped * depths[None], -1)  # (N, P)
+        candidate = coverage > COVERAGE_MIN
+        order = np.argsort(np.where(candidate, z, np.inf), axis=1, kind="stable")[:, :K]
+        n_idx = np.arange(len(p))[:, None]
+        selected = candidate[n_idx, order]  # (N, K)
+        zn = (camera.far - z[n_idx, order]) / (camera.far - camera.near)
+        z_max = np.maximum(np.max(np.where(selected, zn, -np.inf), axis=1), BACKGROUND_EPS)
+        exponent = np.where(selected, (zn - z_max[:, None]) / gamma, -np.inf)
+        weights = np.where(selected, coverage[n_idx, order], 0.0) * np.exp(exponent)
+        background_weight = np.exp((BACKGROUND_EPS - z_max) / gamma)
+        # Shade each selected piece at its point, mapped back onto its original face.
+        sel_bary = clipped[n_idx, order]  # (N, K, 3) over the piece's corners
+        face_bary = np.einsum("nkc,nkcx->nkx", sel_bary, piece_barys[order])
+        colours = shade(scene, piece_faces[order].reshape(-1),
+                        face_bary.reshape(-1, 3)).reshape(*order.shape, 3)
+        colours = np.where(selected[..., None], colours, 0.0)
+        numerator = np.einsum("nk,nkx->nx", weights, colours) + background_weight[:, None] * scene.background
+        image[start:start + chunk] = numerator / (weights.sum(1) + background_weight)[:, None]
+    return image.reshape(camera.height, camera.width, 3)
