@@ -75,7 +75,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     try:
         spec = image_input.spec()
         if spec.depth > 1 or spec.deep:
-            raise DiffphongError(f"{name}: image is a volume or deep image; only flat 2D images are read")
+            raise DiffphongError(
+                f"{name}: image is a volume or deep image; only flat 2D images are read"
+            )
         pixels = image_input.read_image(format="float")
         if pixels is None:
             raise DiffphongError(f"{name}: cannot read image: {image_input.geterror()}")
