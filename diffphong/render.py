@@ -74,6 +74,22 @@ def _shade_jit(scene: Scene, fragments: Fragments):
     return _shade_impl(scene, scene_geometry(scene), fragments)
 
 
+def _canonical_leaf(x):
+    """Leaves as strongly typed float arrays, so that `eqx.tree_at(..., jnp.array(50.0))` or a
+    Python float for a leaf changes a value, not the compiled function's signature."""
+    if isinstance(x, (float, int)) and not isinstance(x, bool):
+        return jnp.asarray(x, dtype=jnp.result_type(float))
+    if isinstance(x, jax.core.Tracer) or hasattr(x, "dtype"):
+        x = jnp.asarray(x)
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(x, dtype=x.dtype)  # drops a weak type
+    return x
+
+
+def canonicalize(scene: Scene) -> Scene:
+    return jax.tree_util.tree_map(_canonical_leaf, scene)
+
+
 def _is_traced(scene: Scene) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(scene))
 
@@ -84,6 +100,7 @@ def _capacity_key(scene: Scene):
 
 def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     """Runs fn(scene, caps) -> (out, stats), growing capacities until nothing overflows."""
+    scene = canonicalize(scene)
     key = _capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
     caps = capacities or _CAPACITY_CACHE.get(key) or default_capacities(3 * scene.num_faces, k)
@@ -119,4 +136,4 @@ def rasterize(scene: Scene, capacities: Capacities | None = None) -> Fragments:
 def shade_fragments(scene: Scene, fragments: Fragments) -> Float[Array, "H W 3"]:
     """Shades and blends precomputed fragments: exact when the geometry and camera are those
     the fragments were rasterized with (materials, lights, k, background may differ)."""
-    return _shade_jit(scene, fragments)
+    return _shade_jit(canonicalize(scene), fragments)
