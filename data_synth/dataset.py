@@ -1,0 +1,159 @@
+"""Writing a dataset of random scenes with their ground truth (`diffphong synth`).
+
+Layout of OUTDIR (every file written atomically; ``index.json`` and ``index.csv`` last, so an
+index never lists a file that is not complete)::
+
+    index.json, index.csv          the list of scenes (below)
+    scene_0000/scene.json          the ground truth: rendering it gives target.exr exactly;
+                                   its "synth" section records the seed, the mesh kind and
+                                   the ranges, its "ground_truth" section the values of the
+                                   fittable parameters (shaped as `diffphong fit` reports them)
+    scene_0000/start.json          the same scene with the `free` parameters perturbed: a
+                                   starting point for `diffphong fit start.json target.exr`
+                                   (its "synth" section records `free` and the perturbation)
+    scene_0000/mesh.obj            the mesh (world space)
+    scene_0000/target.exr          the rendered image (linear)
+    scene_0000/preview.png         the same image, 8-bit sRGB
+
+Scene i is drawn from ``np.random.SeedSequence(seed).spawn(count)[i]``: one seed gives the
+whole dataset, and each scene is reproducible on its own from (seed, i).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from typing import Any
+
+import numpy as np
+
+from diffphong.atomic import atomic_write_json, atomic_write_text
+from diffphong.errors import DiffphongError
+from diffphong.scene import FREE_NAMES
+
+from .sampler import SceneRanges, parameter_values, perturb_scene, sample_scene
+
+__all__ = ["DEFAULT_FREE", "INDEX_FORMAT", "scene_seed", "write_dataset", "write_scene"]
+
+INDEX_FORMAT = "diffphong-synth/1"
+#: the parameters one image of a scene determines (ambient light and light intensity are
+#: fixed: with them free, ambient/ambient_light and diffuse/intensity trade off exactly)
+DEFAULT_FREE = ("ambient", "diffuse", "specular", "shininess", "attenuation_k", "light_position")
+CSV_COLUMNS = ("name", "scene", "start", "target", "preview", "mesh", "mesh_kind", "seed",
+               "index", "faces", "width", "height")
+
+
+def scene_seed(seed: int, index: int, count: int) -> np.random.SeedSequence:
+    """The seed sequence of scene `index` of a dataset of `count` scenes drawn from `seed`."""
+    return np.random.SeedSequence(seed).spawn(count)[index]
+
+
+def write_scene(folder: str | os.PathLike, scene: dict[str, Any], meshes: dict[str, Any],
+                name: str = "scene.json") -> str:
+    """Writes each mesh ({file name: (vertices, faces)}) and the scene JSON into `folder`
+    (created if missing; atomically) and returns the scene file's path, for `load_scene`."""
+    from diffphong.mesh import save_obj
+
+    folder = os.fspath(folder)
+    os.makedirs(folder, exist_ok=True)
+    for file_name, (vertices, faces) in meshes.items():
+        save_obj(os.path.join(folder, file_name), vertices, faces)
+    path = os.path.join(folder, name)
+    atomic_write_json(path, scene)
+    return path
+
+
+def _ground_truth(scene, free) -> dict[str, Any]:
+    names = [n for n in FREE_NAMES if n != "attenuation_k" or scene.attenuation_k is not None]
+    return {"free": ",".join(free), "values": parameter_values(scene, names)}
+
+
+def write_dataset(outdir: str | os.PathLike, count: int, seed: int,
+                  ranges: SceneRanges | None = None, *, width: int = 64, height: int = 48,
+                  mesh_kind: str | None = None, free=DEFAULT_FREE,
+                  perturbation: tuple[float, float] = (0.1, 0.3),
+                  progress: bool = True) -> dict[str, Any]:
+    """Writes `count` random scenes drawn from `seed` into `outdir` (see the module docstring)
+    and returns the index. `free` names the parameters that `start.json` perturbs by a
+    relative amount in `perturbation`. A progress bar goes to stderr when `progress`."""
+    import jax
+
+    from diffphong.images import write_image
+    from diffphong.render import render
+    from diffphong.scene import load_scene, save_scene
+
+    ranges = SceneRanges() if ranges is None else ranges
+    if not (isinstance(count, int) and count >= 1):
+        raise DiffphongError(f"--count: {count!r} is not allowed; an integer >= 1 is needed")
+    if not (isinstance(seed, int) and seed >= 0):
+        raise DiffphongError(f"--seed: {seed!r} is not allowed; an integer >= 0 is needed")
+    free = tuple(free)
+    outdir = os.fspath(outdir)
+    if os.path.exists(outdir) and not os.path.isdir(outdir):
+        raise DiffphongError(f"{outdir}: exists and is not a folder")
+    parent = os.path.dirname(os.path.abspath(outdir))
+    if not os.path.isdir(parent):
+        raise DiffphongError(f"{outdir}: parent folder {parent} does not exist")
+    os.makedirs(outdir, exist_ok=True)
+
+    seeds = np.random.SeedSequence(seed).spawn(count)
+    entries = []
+    bar = _progress(count, progress)
+    try:
+        for i, sequence in enumerate(seeds):
+            name = f"scene_{i:04d}"
+            folder = os.path.join(outdir, name)
+            os.makedirs(folder, exist_ok=True)
+            rng = np.random.default_rng(sequence)
+            sample = sample_scene(rng, ranges, width=width, height=height, mesh_kind=mesh_kind,
+                                  seed_record={"seed": seed, "index": i, "count": count})
+            scene_path = write_scene(folder, sample.scene,
+                                     {"mesh.obj": (sample.vertices, sample.faces)})
+            scene = load_scene(scene_path)
+            truth = _ground_truth(scene, [n for n in free
+                                          if n != "attenuation_k" or scene.attenuation_k is not None])
+            image = np.asarray(jax.block_until_ready(render(_without_paths(scene))))
+            write_image(os.path.join(folder, "target.exr"), image)
+            write_image(os.path.join(folder, "preview.png"), image)
+            save_scene(scene, scene_path, extra={"synth": sample.scene["synth"],
+                                                 "ground_truth": truth})
+            start = perturb_scene(scene, truth["free"].split(","), rng, *perturbation)
+            save_scene(start, os.path.join(folder, "start.json"),
+                       extra={"synth": {**sample.scene["synth"], "start": {
+                           "free": truth["free"], "perturbation": list(perturbation)}}})
+            entries.append({"name": name, "scene": f"{name}/scene.json",
+                            "start": f"{name}/start.json", "target": f"{name}/target.exr",
+                            "preview": f"{name}/preview.png", "mesh": f"{name}/mesh.obj",
+                            "mesh_kind": sample.mesh_kind, "seed": seed, "index": i,
+                            "faces": int(sample.faces.shape[0]), "width": width,
+                            "height": height, "free": truth["free"]})
+            bar.update(1)
+    finally:
+        bar.close()
+    index = {"format": INDEX_FORMAT, "seed": seed, "count": count, "width": width,
+             "height": height, "mesh_kind": mesh_kind, "free": ",".join(free),
+             "perturbation": list(perturbation), "ranges": ranges.to_dict(), "scenes": entries}
+    table = io.StringIO()
+    writer = csv.DictWriter(table, CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(entries)
+    atomic_write_text(os.path.join(outdir, "index.csv"), table.getvalue())
+    atomic_write_json(os.path.join(outdir, "index.json"), index)
+    return index
+
+
+def _without_paths(scene):
+    """`scene` with its (static) mesh paths blanked, so that scenes of one mesh kind share a
+    compiled renderer instead of compiling once per mesh file."""
+    import dataclasses
+
+    objects = tuple(dataclasses.replace(o, mesh=dataclasses.replace(o.mesh, path=""))
+                    for o in scene.objects)
+    return dataclasses.replace(scene, objects=objects)
+
+
+def _progress(count: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=count, desc="synth", unit="scene", disable=not enabled, leave=False)

@@ -1,0 +1,60 @@
+"""`diffphong synth OUTDIR --count N --seed S [--size WxH] [--mesh KIND] [--lights A[-B]]`."""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+
+from ..errors import DiffphongError
+
+
+def add_arguments(p):
+    from data_synth.sampler import MESH_KINDS
+
+    p.add_argument("outdir", help="output folder (created; its parent must exist)")
+    p.add_argument("--count", type=int, default=10, help="number of scenes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the whole dataset (default 0)")
+    p.add_argument("--size", default="64x48", help="image size WxH (default 64x48)")
+    p.add_argument("--mesh", choices=MESH_KINDS,
+                   help="one mesh kind for every scene (default: icosphere, blob or torus)")
+    p.add_argument("--lights", default="1", help="lights per scene: N or LOW-HIGH (default 1)")
+    p.add_argument("--no-attenuation", action="store_true",
+                   help="write scenes with attenuation_k null")
+    p.add_argument("--detail", type=int, default=3,
+                   help="mesh detail (icosphere subdivisions; default 3, 1280 faces)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _size(text: str) -> tuple[int, int]:
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not match or int(match[1]) < 1 or int(match[2]) < 1:
+        raise DiffphongError(f"--size: {text!r} is not allowed; WxH with positive integers "
+                             "(e.g. 64x48) is needed")
+    return int(match[1]), int(match[2])
+
+
+def _lights(text: str) -> tuple[int, int]:
+    match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", text)
+    if not match:
+        raise DiffphongError(f"--lights: {text!r} is not allowed; N or LOW-HIGH is needed")
+    return int(match[1]), int(match[2] or match[1])
+
+
+def run(args) -> int:
+    import dataclasses
+
+    from data_synth import SceneRanges, write_dataset
+
+    width, height = _size(args.size)
+    ranges = dataclasses.replace(SceneRanges(), lights=_lights(args.lights),
+                                 mesh_detail=args.detail,
+                                 attenuation_k=None if args.no_attenuation
+                                 else SceneRanges().attenuation_k)
+    start = time.perf_counter()
+    index = write_dataset(args.outdir, args.count, args.seed, ranges, width=width,
+                          height=height, mesh_kind=args.mesh, progress=not args.quiet)
+    print(f"wrote {index['count']} scenes ({width}x{height}, seed {args.seed}) to "
+          f"{args.outdir} in {time.perf_counter() - start:.1f} s; index: "
+          f"{args.outdir}/index.json", file=sys.stderr)
+    return 0
