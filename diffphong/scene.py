@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 from typing import Any
 
@@ -20,6 +19,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .errors import DiffphongError
+from .validate import (CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS, MATERIAL_KEYS,
+                       MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, MAX_MAGNITUDE, OBJECT_KEYS,
+                       RASTER_KEYS, SCENE_KEYS, Fields, check_camera_geometry, short)
 
 PROJECTIONS = ("perspective", "orthographic")
 SHADINGS = ("phong", "gouraud", "flat")
@@ -122,7 +124,6 @@ class Scene(eqx.Module):
     height: int = eqx.field(static=True, default=240)
     shading: str = eqx.field(static=True, default="phong")
     cull_backfaces: bool = eqx.field(static=True, default=True)
-    path: str = eqx.field(static=True, default="")
 
     @property
     def num_faces(self) -> int:
@@ -130,61 +131,6 @@ class Scene(eqx.Module):
 
 
 # ----------------------------------------------------------------------------- loading
-
-
-class _Fields:
-    """Reads typed values out of a JSON object, naming the file and the dotted field on error."""
-
-    def __init__(self, path: str):
-        self.path = path
-
-    def fail(self, field: str, message: str):
-        raise DiffphongError(f"{self.path}: {field}: {message}")
-
-    def obj(self, data, field):
-        if not isinstance(data, dict):
-            self.fail(field, f"expected an object, got {_short(data)}")
-        return data
-
-    def number(self, value, field, *, lo=None, hi=None, lo_open=False, hi_open=False):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(field, f"expected a number, got {_short(value)}")
-        v = float(value)
-        if not math.isfinite(v):
-            self.fail(field, f"{value} is not finite")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            self.fail(field, f"{v:g} must be {'>' if lo_open else '>='} {lo:g}"
-                      + (f" and {'<' if hi_open else '<='} {hi:g}" if hi is not None else ""))
-        if hi is not None and (v > hi or (hi_open and v == hi)):
-            self.fail(field, f"{v:g} must be {'<' if hi_open else '<='} {hi:g}")
-        return v
-
-    def triple(self, value, field, *, lo=None):
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            value = [value] * 3
-        if not isinstance(value, (list, tuple)) or len(value) != 3:
-            self.fail(field, f"expected 3 numbers (or one for a grey triple), got {_short(value)}")
-        return [self.number(v, f"{field}[{i}]", lo=lo) for i, v in enumerate(value)]
-
-    def integer(self, value, field, *, lo):
-        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-            self.fail(field, f"expected an integer >= {lo}, got {_short(value)}")
-        return value
-
-    def choice(self, value, field, allowed):
-        if value not in allowed:
-            self.fail(field, f"{_short(value)} is not one of {', '.join(allowed)}")
-        return value
-
-    def boolean(self, value, field):
-        if not isinstance(value, bool):
-            self.fail(field, f"expected true or false, got {_short(value)}")
-        return value
-
-
-def _short(value) -> str:
-    text = json.dumps(value) if not isinstance(value, str) else repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -195,116 +141,154 @@ def load_scene(path: str | os.PathLike) -> Scene:
             data = json.load(fh)
     except FileNotFoundError:
         raise DiffphongError(f"{path}: scene file not found") from None
+    except IsADirectoryError:
+        raise DiffphongError(f"{path}: is a folder; a scene file (JSON) is needed") from None
     except json.JSONDecodeError as exc:
         raise DiffphongError(f"{path}: not valid JSON: {exc.msg} at line {exc.lineno}, "
                              f"column {exc.colno}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DiffphongError(f"{path}: cannot read the scene file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise DiffphongError(f"{path}: not a text (UTF-8) file: byte {exc.start} cannot be "
+                             "decoded; a scene file is JSON") from None
+    except RecursionError:
+        raise DiffphongError(f"{path}: not a scene file: JSON nested too deeply") from None
+    except OSError as exc:
+        raise DiffphongError(f"{path}: cannot read the scene file: {exc.strerror}") from None
     return scene_from_dict(data, path)
 
 
 def scene_from_dict(data: dict[str, Any], path: str = "<scene>") -> Scene:
-    """Builds a Scene from the parsed JSON of a scene file; mesh paths are relative to `path`."""
-    f = _Fields(path)
+    """Builds a Scene from the parsed JSON of a scene file; mesh paths are relative to `path`.
+
+    Raises `DiffphongError` for any bad value (naming `path` and the field); warns about keys
+    that SCENE_FORMAT.md does not define."""
+    f = Fields(path)
     f.obj(data, "scene")
-    image = f.obj(data.get("image", {}), "image")
-    if "width" not in image or "height" not in image:
-        f.fail("image", "needs width and height")
-    width = f.integer(image["width"], "image.width", lo=1)
-    height = f.integer(image["height"], "image.height", lo=1)
+    f.known_keys(data, "", SCENE_KEYS, EXTENSION_SECTIONS)
+    for key in ("image", "camera", "objects"):
+        if key not in data:
+            f.fail(key, "missing; a scene needs image, camera and objects")
+    image = f.obj(data["image"], "image")
+    f.known_keys(image, "image", IMAGE_KEYS)
+    for key in ("width", "height"):
+        if key not in image:
+            f.fail(f"image.{key}", f"missing; an integer from 1 to {MAX_IMAGE_SIDE} is needed")
+    width = f.integer(image["width"], "image.width", lo=1, hi=MAX_IMAGE_SIDE)
+    height = f.integer(image["height"], "image.height", lo=1, hi=MAX_IMAGE_SIDE)
     background = f.triple(image.get("background", 0.0), "image.background")
 
-    camera = _camera_from_dict(f, f.obj(data.get("camera"), "camera"))
+    camera = _camera_from_dict(f, f.obj(data["camera"], "camera"))
     ambient_light = f.triple(data.get("ambient_light", 0.0), "ambient_light", lo=0.0)
-
-    lights_data = data.get("lights", [])
-    if not isinstance(lights_data, list):
-        f.fail("lights", f"expected a list of lights, got {_short(lights_data)}")
-    lights = []
-    for i, light in enumerate(lights_data):
-        f.obj(light, f"lights[{i}]")
-        if "position" not in light:
-            f.fail(f"lights[{i}].position", "missing")
-        lights.append(Light(position=_float(f.triple(light["position"], f"lights[{i}].position")),
-                            intensity=_float(f.triple(light.get("intensity", 1.0),
-                                                      f"lights[{i}].intensity", lo=0.0))))
+    lights = _lights_from_list(f, data.get("lights", []))
 
     k = data.get("attenuation_k", None)
     attenuation_k = None if k is None else _float(f.number(k, "attenuation_k", lo=0.0))
     shading = f.choice(data.get("shading", "phong"), "shading", SHADINGS)
     cull = f.boolean(data.get("cull_backfaces", True), "cull_backfaces")
+    raster = _raster_from_dict(f, f.obj(data.get("raster", {}), "raster"))
 
-    raster = f.obj(data.get("raster", {}), "raster")
-    mode = f.choice(raster.get("mode", "hard"), "raster.mode", RASTER_MODES)
-    sigma = f.number(raster.get("sigma", 1e-4), "raster.sigma", lo=0.0, lo_open=True)
-    gamma = f.number(raster.get("gamma", 1e-4), "raster.gamma", lo=0.0, lo_open=True)
-    fpp = f.integer(raster.get("faces_per_pixel", 8), "raster.faces_per_pixel", lo=1)
-
-    objects_data = data.get("objects")
+    objects_data = data["objects"]
     if not isinstance(objects_data, list) or not objects_data:
-        f.fail("objects", "expected a non-empty list of objects")
+        f.fail("objects", f"expected a non-empty list of objects, got {short(objects_data)}")
     base = os.path.dirname(os.path.abspath(path)) if path != "<scene>" else os.getcwd()
     objects = tuple(_object_from_dict(f, f.obj(o, f"objects[{i}]"), f"objects[{i}]", base)
                     for i, o in enumerate(objects_data))
     return Scene(background=_float(background), camera=camera, ambient_light=_float(ambient_light),
-                 lights=tuple(lights), attenuation_k=attenuation_k,
-                 raster=Raster(sigma=_float(sigma), gamma=_float(gamma), mode=mode,
-                               faces_per_pixel=fpp),
+                 lights=lights, attenuation_k=attenuation_k, raster=raster,
                  objects=objects, width=width, height=height, shading=shading,
-                 cull_backfaces=cull, path=os.path.abspath(path) if path != "<scene>" else "")
+                 cull_backfaces=cull)
 
 
-def _camera_from_dict(f: _Fields, cam: dict) -> Camera:
+def _lights_from_list(f: Fields, lights_data) -> tuple[Light, ...]:
+    if not isinstance(lights_data, list):
+        f.fail("lights", f"expected a list of lights, got {short(lights_data)}")
+    lights = []
+    for i, light in enumerate(lights_data):
+        field = f"lights[{i}]"
+        f.obj(light, field)
+        f.known_keys(light, field, LIGHT_KEYS)
+        if "position" not in light:
+            f.fail(f"{field}.position", "missing; a light needs a position (3 numbers)")
+        lights.append(Light(position=_float(f.triple(light["position"], f"{field}.position")),
+                            intensity=_float(f.triple(light.get("intensity", 1.0),
+                                                      f"{field}.intensity", lo=0.0))))
+    return tuple(lights)
+
+
+def _raster_from_dict(f: Fields, raster: dict) -> Raster:
+    f.known_keys(raster, "raster", RASTER_KEYS)
+    mode = f.choice(raster.get("mode", "hard"), "raster.mode", RASTER_MODES)
+    sigma = f.number(raster.get("sigma", 1e-4), "raster.sigma", lo=0.0, lo_open=True)
+    gamma = f.number(raster.get("gamma", 1e-4), "raster.gamma", lo=0.0, lo_open=True)
+    fpp = f.integer(raster.get("faces_per_pixel", 8), "raster.faces_per_pixel", lo=1,
+                    hi=MAX_FACES_PER_PIXEL)
+    return Raster(sigma=_float(sigma), gamma=_float(gamma), mode=mode, faces_per_pixel=fpp)
+
+
+def _camera_from_dict(f: Fields, cam: dict) -> Camera:
+    f.known_keys(cam, "camera", CAMERA_KEYS)
     for key in ("eye", "target"):
         if key not in cam:
-            f.fail(f"camera.{key}", "missing")
-    eye = np.array(f.triple(cam["eye"], "camera.eye"))
-    target = np.array(f.triple(cam["target"], "camera.target"))
-    up = np.array(f.triple(cam.get("up", [0.0, 1.0, 0.0]), "camera.up"))
+            f.fail(f"camera.{key}", "missing; a camera needs eye and target (3 numbers each)")
+    eye = f.triple(cam["eye"], "camera.eye")
+    target = f.triple(cam["target"], "camera.target")
+    up = f.triple(cam.get("up", [0.0, 1.0, 0.0]), "camera.up")
     projection = f.choice(cam.get("projection", "perspective"), "camera.projection", PROJECTIONS)
     fov = f.number(cam.get("fov_y_deg", 45.0), "camera.fov_y_deg", lo=0.0, hi=180.0,
                    lo_open=True, hi_open=True)
+    if projection == "orthographic" and "ortho_height" not in cam:
+        f.fail("camera.ortho_height", "missing; an orthographic projection needs the height of "
+               "its view window (a number > 0)")
     ortho_height = f.number(cam.get("ortho_height", 2.0), "camera.ortho_height", lo=0.0,
                             lo_open=True)
-    if projection == "orthographic" and "ortho_height" not in cam:
-        f.fail("camera.ortho_height", "required for an orthographic projection")
-    near = f.number(cam.get("near", 0.1), "camera.near", lo=0.0, lo_open=projection == "perspective")
-    far = f.number(cam.get("far", 100.0), "camera.far")
+    perspective = projection == "perspective"
+    near = f.number(cam.get("near", 0.1), "camera.near", lo=0.0, lo_open=perspective)
+    far = f.number(cam.get("far", 100.0), "camera.far", lo=0.0, lo_open=True)
     if near >= far:
-        f.fail("camera.near", f"near ({near:g}) must be less than far ({far:g})")
-    forward = target - eye
-    norm = np.linalg.norm(forward)
-    if norm <= 1e-12 * max(1.0, np.linalg.norm(eye)):
-        f.fail("camera.target", f"equals camera.eye {eye.tolist()}: no view direction")
-    if np.linalg.norm(up) == 0.0 or np.linalg.norm(np.cross(forward / norm, up / np.linalg.norm(up))) < 1e-6:
-        f.fail("camera.up", f"{up.tolist()} is parallel to the view direction (or zero)")
+        f.fail("camera.near", f"{near:g} is not less than camera.far ({far:g}); near must be "
+               "less than far")
+    check_camera_geometry(f, eye, target, up)
     return Camera(eye=_float(eye), target=_float(target), up=_float(up), fov_y_deg=_float(fov),
                   ortho_height=_float(ortho_height), near=_float(near), far=_float(far),
                   projection=projection)
 
 
-def _object_from_dict(f: _Fields, obj: dict, field: str, base: str) -> SceneObject:
+def _object_from_dict(f: Fields, obj: dict, field: str, base: str) -> SceneObject:
     from .mesh import load_mesh  # local import: mesh loading pulls in trimesh
 
-    mesh_path = obj.get("mesh")
+    f.known_keys(obj, field, OBJECT_KEYS)
+    if "mesh" not in obj:
+        f.fail(f"{field}.mesh", "missing; an object needs a mesh file path (OBJ or PLY)")
+    mesh_path = obj["mesh"]
     if not isinstance(mesh_path, str) or not mesh_path:
-        f.fail(f"{field}.mesh", f"expected a mesh file path, got {_short(mesh_path)}")
+        f.fail(f"{field}.mesh", f"expected a mesh file path (a string), got {short(mesh_path)}")
     full = mesh_path if os.path.isabs(mesh_path) else os.path.join(base, mesh_path)
-    try:
-        data = load_mesh(full)
-    except DiffphongError as exc:
-        raise DiffphongError(f"{f.path}: {field}.mesh: {exc}") from None
     mat = f.obj(obj.get("material", {}), f"{field}.material")
+    f.known_keys(mat, f"{field}.material", MATERIAL_KEYS)
     material = Material(
         ambient=_float(f.triple(mat.get("ambient", 0.0), f"{field}.material.ambient", lo=0.0)),
         diffuse=_float(f.triple(mat.get("diffuse", 0.0), f"{field}.material.diffuse", lo=0.0)),
         specular=_float(f.triple(mat.get("specular", 0.0), f"{field}.material.specular", lo=0.0)),
         shininess=_float(f.number(mat.get("shininess", 1.0), f"{field}.material.shininess",
                                   lo=0.0, lo_open=True)))
+    try:
+        data = load_mesh(full)
+    except DiffphongError as exc:
+        raise DiffphongError(f"{f.path}: {field}.mesh: {exc}") from None
+    _check_mesh_range(f, f"{field}.mesh", full, data.vertices)
     mesh = Mesh(vertices=_float(data.vertices),
                 normals=None if data.normals is None else _float(data.normals),
                 faces=StaticArray(np.asarray(data.faces, np.int32)), path=os.path.abspath(full))
     return SceneObject(mesh=mesh, material=material)
+
+
+def _check_mesh_range(f: Fields, field: str, mesh_path: str, vertices: np.ndarray) -> None:
+    """Vertices beyond MAX_MAGNITUDE would overflow float32 products in the renderer."""
+    too_large = np.abs(vertices).max(axis=1) > MAX_MAGNITUDE
+    if too_large.any():
+        first = int(np.argmax(too_large))
+        f.fail(field, f"{mesh_path}: {int(too_large.sum())} vertices lie beyond "
+               f"+-{MAX_MAGNITUDE:g} (first: vertex {first}, {vertices[first].tolist()}); coordinates must lie "
+               "within it (float32 arithmetic of the renderer)")
 
 
 # ----------------------------------------------------------------------------- saving
