@@ -64,13 +64,52 @@ def enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def _terminate(signum, frame):
+    # SIGTERM (a batch system's stop, `kill`) ends a run exactly like Ctrl-C: the atomic
+    # writers then remove their temporary files and nothing half-written is left behind.
+    raise KeyboardInterrupt
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    # Warnings (unknown keys, degenerate faces) as one `warning: ...` line, like errors.
+    (file or sys.stderr).write(f"warning: {message}\n")
+
+
+def _install_signal_and_warning_handlers():
+    """Installs both; returns a function that restores what was there (for in-process use)."""
+    import signal
+    import threading
+    import warnings
+
+    previous_warning = warnings.showwarning
+    previous_term = None
+    if threading.current_thread() is threading.main_thread():
+        previous_term = signal.signal(signal.SIGTERM, _terminate)
+    warnings.showwarning = _one_line_warning
+
+    def restore():
+        warnings.showwarning = previous_warning
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
+
+    return restore
+
+
 def main(argv: list[str] | None = None) -> int:
     # XLA logs a harmless "machine feature" complaint at error level for every entry it loads
     # from the persistent cache; keep the command line's stderr to our own lines.
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    argv = sys.argv[1:] if argv is None else argv
+    restore = _install_signal_and_warning_handlers()
+    try:
+        return _main(argv)
+    finally:
+        restore()
+
+
+def _main(argv: list[str]) -> int:
     from .errors import DiffphongError
 
-    argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
