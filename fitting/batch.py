@@ -43,8 +43,8 @@ from .result import FitResult, grouped_errors
 from .solve import SOLVERS, SolverConfig, result_name, solve_problem
 from .uncertainty import TOLERANCE, analyse, residuals_and_jacobian
 
-__all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch", "prepare_problems",
-           "problem_mesh", "solve_prepared"]
+__all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch", "padded_to",
+           "prepare_problems", "problem_mesh", "solve_prepared"]
 
 AXIS = "problems"
 
@@ -54,7 +54,9 @@ AXIS = "problems"
 
 def problem_mesh(devices=None) -> Mesh:
     """A 1-D mesh named "problems" over `devices` (default: every device of every process)."""
-    devices = jax.devices() if devices is None else list(devices)
+    # grouped by process, so that each process's rows of a batch are one contiguous block
+    devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id)) if devices is None \
+        else list(devices)
     return Mesh(np.asarray(devices), (AXIS,))
 
 
@@ -215,12 +217,19 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
         counts.append(int(np.count_nonzero(sqrt_w[0])))
         if progress is not None:
             progress(1)
-    common = _shapes_of(built[0]) if shapes is None else shapes
-    for p in built:
+    empty = Prepared(None, np.stack(theta0), layout, None, built, list(scenes), [], counts)
+    return padded_to(empty, shapes)
+
+
+def padded_to(prepared: Prepared, shapes: Shapes | None = None) -> Prepared:
+    """`prepared` padded to the union of its problems' shapes and `shapes` (a distributed run
+    passes the union over every process, so that all processes stack equal shapes)."""
+    common = _shapes_of(prepared.originals[0]) if shapes is None else shapes
+    for p in prepared.originals:
         common = common.union(_shapes_of(p))
-    stacked = _stack([_padded(p, common) for p in built])
-    return Prepared(stacked, np.stack(theta0), layout, common, built, list(scenes),
-                    [_real_rows(p, common) for p in built], counts)
+    stacked = _stack([_padded(p, common) for p in prepared.originals])
+    return prepared._replace(problems=stacked, shapes=common,
+                             rows=[_real_rows(p, common) for p in prepared.originals])
 
 
 # ----------------------------------------------------------------------------- solving
@@ -285,18 +294,18 @@ def _to_host(tree):
 
 
 def solve_prepared(prepared: Prepared, config: SolverConfig, mesh: Mesh, *,
-                   batch_size: int | None = None, chunks: int | None = None,
-                   put=_put_local, local=_to_host,
+                   batch_size: int | None = None, size: int | None = None,
+                   chunks: int | None = None, put=_put_local, local=_to_host,
                    progress: Callable[[int], None] | None = None):
-    """Solves every problem of `prepared` in compiled calls of `chunk_size(...)` problems
-    sharded over `mesh`; returns (host arrays with leading axis N, seconds compiling).
+    """Solves every problem of `prepared` in compiled calls of `size` problems (default
+    `chunk_size(N, batch_size, devices)`) sharded over `mesh`; returns (host arrays with
+    leading axis N, seconds compiling).
 
-    `chunks` forces that many calls (a distributed run: every process must make the same
-    calls); `put(tree, sharding)` makes the arrays each call takes and `local(tree)` brings
-    this process's rows of the results to the host (defaults: one process)."""
+    A distributed run passes `size` (this process's rows per call), `chunks` (every process
+    makes the same calls), `put(tree, sharding)` (global arrays from each process's rows)
+    and `local(tree)` (this process's rows of the results, on the host)."""
     n = prepared.theta0.shape[0]
-    size = chunk_size(n, batch_size, mesh.local_mesh.devices.size if jax.process_count() > 1
-                      else mesh.devices.size)
+    size = chunk_size(n, batch_size, mesh.devices.size) if size is None else size
     count = -(-n // size) if chunks is None else chunks
     sharding = NamedSharding(mesh, P(AXIS))
     outputs, compile_seconds = [], 0.0
@@ -381,7 +390,8 @@ def fit_batch(scenes: Sequence[Scene], targets: Sequence, free, *, solver: str =
     start = time.perf_counter()
     config = _config(solver, max_steps, rtol, atol, linear_init)
     mesh = problem_mesh() if mesh is None else mesh
-    prepared = prepare_problems(scenes, targets, free, masks=masks, weights=weights, names=names)
+    prepared = prepare_problems(scenes, targets, free, masks=masks, weights=weights, names=names,
+                                progress=None)
     out, compile_seconds = solve_prepared(prepared, config, mesh, batch_size=batch_size,
                                           progress=progress)
     return finish(prepared, out, config, time.perf_counter() - start, compile_seconds, tol)
