@@ -20,6 +20,7 @@ import trimesh
 
 from .atomic import atomic_write_text
 from .errors import DiffphongError
+from .validate import MAX_MAGNITUDE
 
 __all__ = ["MeshData", "load_mesh", "save_obj"]
 
@@ -217,6 +218,14 @@ def _validated(name, vertices, faces, normals) -> MeshData:
             f"{name}: {int(bad.sum())} vertices have NaN or infinite coordinates "
             f"(first: vertex {int(np.argmax(bad))}, {vertices[np.argmax(bad)].tolist()}); "
             "all must be finite"
+        )
+    huge = np.abs(vertices).max(axis=1) > MAX_MAGNITUDE
+    if huge.any():
+        first = int(np.argmax(huge))
+        raise DiffphongError(
+            f"{name}: {int(huge.sum())} vertices lie beyond +-{MAX_MAGNITUDE:g} (first: vertex "
+            f"{first}, {vertices[first].tolist()}); coordinates must lie within it (float32 "
+            "arithmetic of the renderer)"
         )
     out_of_range = (faces < 0) | (faces >= len(vertices))
     if out_of_range.any():

@@ -20,7 +20,7 @@ from jaxtyping import Array, Float
 
 from .errors import DiffphongError
 from .validate import (CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS, MATERIAL_KEYS,
-                       MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, MAX_MAGNITUDE, OBJECT_KEYS,
+                       MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, OBJECT_KEYS,
                        RASTER_KEYS, SCENE_KEYS, Fields, check_camera_geometry, short)
 
 PROJECTIONS = ("perspective", "orthographic")
@@ -274,21 +274,10 @@ def _object_from_dict(f: Fields, obj: dict, field: str, base: str) -> SceneObjec
         data = load_mesh(full)
     except DiffphongError as exc:
         raise DiffphongError(f"{f.path}: {field}.mesh: {exc}") from None
-    _check_mesh_range(f, f"{field}.mesh", full, data.vertices)
     mesh = Mesh(vertices=_float(data.vertices),
                 normals=None if data.normals is None else _float(data.normals),
                 faces=StaticArray(np.asarray(data.faces, np.int32)), path=os.path.abspath(full))
     return SceneObject(mesh=mesh, material=material)
-
-
-def _check_mesh_range(f: Fields, field: str, mesh_path: str, vertices: np.ndarray) -> None:
-    """Vertices beyond MAX_MAGNITUDE would overflow float32 products in the renderer."""
-    too_large = np.abs(vertices).max(axis=1) > MAX_MAGNITUDE
-    if too_large.any():
-        first = int(np.argmax(too_large))
-        f.fail(field, f"{mesh_path}: {int(too_large.sum())} vertices lie beyond "
-               f"+-{MAX_MAGNITUDE:g} (first: vertex {first}, {vertices[first].tolist()}); coordinates must lie "
-               "within it (float32 arithmetic of the renderer)")
 
 
 # ----------------------------------------------------------------------------- saving

@@ -34,12 +34,17 @@ def run(args) -> int:
     from ..render import TRACE_COUNTS, render
     from ..scene import load_scene
 
+    from ..images import EXTENSIONS
+    from ..validate import check_image_size
+
     check_output_path(args.output)
+    # Everything that can be checked before the (slow) render is checked first.
+    if os.path.splitext(args.output)[1].lower() not in EXTENSIONS:
+        raise DiffphongError(f"{args.output}: -o/--output: image format "
+                             f"{os.path.splitext(args.output)[1] or '(no extension)'!r} is not "
+                             f"one of {', '.join(EXTENSIONS)}")
+    check_image_size(args.width, args.height, "--")
     scene = load_scene(args.scene)
-    for name in ("width", "height"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            raise DiffphongError(f"--{name}: {value} must be a positive integer")
     changes = {k: getattr(args, k) for k in ("shading", "width", "height")
                if getattr(args, k) is not None}
     scene = dataclasses.replace(scene, **changes) if changes else scene
