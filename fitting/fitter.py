@@ -1,0 +1,232 @@
+"""`fit(scenes, targets, free, ...)`: the checked, timed, reporting wrapper of the pure core."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffphong.errors import DiffphongError
+from diffphong.scene import Scene
+
+from .objective import Problem, build_problem
+from .params import apply, constrained, grouped, make_layout, to_theta
+from .result import FitResult, grouped_errors
+from .solve import SOLVERS, SolverConfig, multistart_thetas, progress_sink, result_name, \
+    solve_problem, solve_starts
+from .uncertainty import TOLERANCE, analyse, residuals_and_jacobian
+
+_COMPILED: dict = {}
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+_SPANS: list = []
+
+
+def _record_span(event, start, end, **kwargs):
+    if event in _COMPILE_EVENTS:
+        _SPANS.append((start, end))
+
+
+jax.monitoring.register_event_time_span_listener(_record_span)
+
+
+def compile_seconds_since(t0: float) -> float:
+    """Seconds (wall clock, overlaps merged) that JAX spent tracing, lowering and compiling
+    since time.time() was t0: every compilation of the fit, the rasterizer's included."""
+    spans = sorted((max(a, t0), b) for a, b in _SPANS if b > t0)
+    total, cur_a, cur_b = 0.0, None, None
+    for a, b in spans:
+        if cur_b is None or a > cur_b:
+            total += 0.0 if cur_b is None else cur_b - cur_a
+            cur_a, cur_b = a, b
+        else:
+            cur_b = max(cur_b, b)
+    return total + (0.0 if cur_b is None else cur_b - cur_a)
+
+
+def _as_list(x, n: int, what: str) -> list:
+    if x is None:
+        return [None] * n
+    if isinstance(x, (list, tuple)):
+        if len(x) != n:
+            raise DiffphongError(f"{what}: {len(x)} given for {n} scene(s)")
+        return list(x)
+    if n != 1:
+        raise DiffphongError(f"{what}: one array given for {n} scenes; give a list, one per scene")
+    return [x]
+
+
+def _check_image(name: str, array, scene: Scene, *, channels_ok=(3,), lo=None) -> np.ndarray:
+    a = np.asarray(array, np.float64)
+    want = (scene.height, scene.width)
+    if a.shape[:2] != want or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in channels_ok):
+        raise DiffphongError(f"{name}: shape {a.shape} does not match the scene's image "
+                             f"({scene.height}, {scene.width}"
+                             + (", 3)" if channels_ok == (3,) else ")") )
+    bad = ~np.isfinite(a)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0][:2])
+        raise DiffphongError(f"{name}: {int(bad.sum())} non-finite value(s), the first at "
+                             f"(row, column) {where}")
+    if lo is not None and (a < lo).any():
+        raise DiffphongError(f"{name}: negative values are not allowed (min {a.min():g})")
+    return a
+
+
+def check_inputs(scenes, targets, masks, weights, solver, max_steps, multistart):
+    """Validates everything before any work; returns (scenes, targets, sqrt_weights)."""
+    scenes = list(scenes) if isinstance(scenes, (list, tuple)) else [scenes]
+    if not scenes or not all(isinstance(s, Scene) for s in scenes):
+        raise DiffphongError("scenes: expected a Scene or a non-empty list of Scenes")
+    if solver not in SOLVERS:
+        raise DiffphongError(f"solver: {solver!r} is not one of {', '.join(SOLVERS)}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise DiffphongError(f"max_steps: {max_steps!r} must be an integer >= 1")
+    if isinstance(multistart, bool) or not isinstance(multistart, int) or multistart < 0:
+        raise DiffphongError(f"multistart: {multistart!r} must be an integer >= 0")
+    targets = _as_list(targets, len(scenes), "targets")
+    masks = _as_list(masks, len(scenes), "masks")
+    weights = _as_list(weights, len(scenes), "weights")
+    checked, sqrt_w = [], []
+    for i, (s, t, m, w) in enumerate(zip(scenes, targets, masks, weights)):
+        tag = f"[{i}]" if len(scenes) > 1 else ""
+        if t is None:
+            raise DiffphongError(f"targets{tag}: missing")
+        checked.append(_check_image(f"targets{tag}", t, s))
+        total = np.ones((s.height, s.width, 3))
+        if m is not None:
+            m = _check_image(f"masks{tag}", m, s, channels_ok=(1, 3), lo=0.0)
+            total = total * (m if m.ndim == 3 else m[..., None])
+        if w is not None:
+            w = _check_image(f"weights{tag}", w, s, channels_ok=(1, 3), lo=0.0)
+            total = total * (w if w.ndim == 3 else w[..., None])
+        if not (total > 0).any():
+            raise DiffphongError(f"masks{tag}/weights{tag}: every pixel has weight 0")
+        sqrt_w.append(np.sqrt(total))
+    return scenes, checked, sqrt_w
+
+
+def _compiled(fn, *args):
+    """AOT-compiled `fn(*args)`, cached by the arguments' structure; returns (callable, seconds)."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    key = (fn, treedef, tuple((np.shape(x), np.result_type(x)) if eqx.is_array(x) else x
+                              for x in leaves))
+    if key not in _COMPILED:
+        _COMPILED[key] = eqx.filter_jit(fn).lower(*args).compile()
+    return _COMPILED[key]
+
+
+def _printer(count: float, background: float, history: list, progress) -> Callable:
+    def sink(loss_this, loss_accepted, step):
+        rms = math.sqrt(max(2.0 * loss_this + background, 0.0) / count)
+        best = math.sqrt(max(2.0 * loss_accepted + background, 0.0) / count)
+        history.append({"iteration": len(history) + 1, "residual": rms,
+                        "accepted_residual": best, "step": step})
+        if callable(progress):
+            progress(len(history), rms, step)
+        elif progress:
+            print(f"iteration {len(history):4d}  residual {rms:.6e}  step {step:.3e}", flush=True)
+    return sink
+
+
+def fit(scenes: Scene | Sequence[Scene], targets, free, *, solver: str = "lm", masks=None,
+        weights=None, max_steps: int = 100, rtol: float = 1e-10, atol: float = 1e-12,
+        multistart: int = 0, key=None, progress=None, linear_init: bool = True,
+        tol: float = TOLERANCE) -> FitResult:
+    """Fits the `free` parameters of `scenes` to `targets`; see FitResult for what comes back.
+
+    scenes: a Scene or a list (views or lighting setups of one object: a free name means the
+        same parameter in every scene; its start is the first scene's value).
+    targets: an (H, W, 3) linear image per scene. masks, weights: (H, W) or (H, W, 3) arrays
+        >= 0 per scene (None: all pixels, weight 1); a pixel's weight is mask * weight, and
+        should be proportional to 1 / noise variance for the standard errors to hold.
+    free: "diffuse,specular" or a list of names (params.GROUP_NAMES, objects[i].<field>,
+        lights[i].<position|intensity>, camera.<eye|target|fov_y_deg> in soft mode).
+    solver: "lm", "gauss-newton", "dogleg" or "bfgs". multistart: that many extra random
+        starts over shininess and light positions (key: a PRNG key, default key 0), solved
+        together with vmap; the best is kept. progress: None, True (one line per step on
+        stdout) or callable(iteration, residual, step). tol: see fitting.uncertainty.
+    Raises DiffphongError for bad input (before any work); a fit that fails numerically
+    returns with `success` False and `result` saying why (values are never NaN).
+    """
+    start, t0 = time.perf_counter(), time.time()
+    scenes, targets, sqrt_w = check_inputs(scenes, targets, masks, weights, solver, max_steps,
+                                           multistart)
+    layout = make_layout(free, scenes)
+    problem = build_problem(scenes, targets, layout, sqrt_w)
+    theta0 = to_theta(layout, scenes[0])
+    count = float(sum(np.count_nonzero(w) for w in sqrt_w))
+    background = float(sum(v.background for v in problem.views))
+    history: list = []
+    if multistart:
+        config = SolverConfig(solver, rtol, atol, max_steps, linear_init, verbose=False)
+        key = jax.random.PRNGKey(0) if key is None else key
+        thetas = multistart_thetas(problem, theta0, multistart, key)
+        run = _compiled(solve_starts, problem, thetas, config)
+        solve_start = time.perf_counter()
+        thetas, stats = jax.block_until_ready(run(problem, thetas, config))
+        solve_seconds = time.perf_counter() - solve_start
+        costs = np.where(np.isfinite(np.asarray(stats["cost"])), np.asarray(stats["cost"]), np.inf)
+        best = int(np.argmin(costs))
+        for i, c in enumerate(costs):
+            history.append({"start": i, "residual": math.sqrt(c / count) if np.isfinite(c) else None,
+                            "iterations": int(stats["steps"][i])})
+            rms = history[-1]["residual"]
+            if callable(progress):
+                progress(i + 1, float("inf") if rms is None else rms, 0.0)
+            elif progress:
+                print(f"start {i:3d}  residual {rms}  iterations {history[-1]['iterations']}",
+                      flush=True)
+        theta = thetas[best]
+        stats = jax.tree.map(lambda x: x[best], stats)
+    else:
+        config = SolverConfig(solver, rtol, atol, max_steps, linear_init, verbose=True)
+        run = _compiled(solve_problem, problem, theta0, config)
+        with progress_sink(_printer(count, background, history, progress)):
+            solve_start = time.perf_counter()
+            theta, stats = jax.block_until_ready(run(problem, theta0, config))
+            solve_seconds = time.perf_counter() - solve_start
+    return _finish(problem, scenes, theta, theta0, stats, config, history, count, start, t0,
+                   solve_seconds, tol)
+
+
+def _finish(problem: Problem, scenes, theta, theta0, stats, config, history, count, start, t0,
+            solve_seconds, tol) -> FitResult:
+    from .objective import cost
+
+    layout = problem.layout
+    result = result_name(int(stats["result"]))
+    jac_fn = _compiled(residuals_and_jacobian, problem, theta)
+    r, jac = jax.block_until_ready(jac_fn(problem, theta))
+    info = analyse(problem, theta, tol, r, jac)
+    flagged = info["flagged"]
+    if result == "successful" and flagged.any():
+        result = "unidentifiable"
+    x = np.asarray(constrained(layout, theta), np.float64)
+    values = {g: np.asarray(v) for g, v in grouped(layout, x).items()}
+    fitted = [apply(layout, theta, s) for s in scenes]
+    residual = math.sqrt(float(stats["cost"]) / count) if np.isfinite(float(stats["cost"])) else float("inf")
+    start_cost = float(cost(theta0, problem))
+    messages = {"successful": "converged",
+                "max_steps_reached": f"stopped after max_steps={config.max_steps} steps "
+                                     "without meeting the tolerances",
+                "nonfinite": "the solve produced non-finite values; the start is returned",
+                "unidentifiable": "; ".join(u["message"] for u in
+                                            info["identifiability"]["unidentifiable"])}
+    return FitResult(
+        scene=fitted[0] if len(fitted) == 1 else fitted, values=values,
+        standard_errors=grouped_errors(layout, info["standard_errors"], flagged),
+        iterations=int(stats["steps"]), residual=residual, result=result,
+        success=result == "successful", solver=config.solver,
+        wall_seconds=time.perf_counter() - start, compile_seconds=compile_seconds_since(t0),
+        solve_seconds=solve_seconds,
+        identifiability=info["identifiability"], history=history,
+        message=messages.get(result, result), theta=np.asarray(theta),
+        labels=tuple(layout.labels()), covariance=info["covariance"],
+        start_residual=math.sqrt(start_cost / count))

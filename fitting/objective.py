@@ -1,0 +1,149 @@
+"""Residuals of one or several images of one scene, over cached fragments.
+
+`build_problem` does all the work that does not depend on the free parameters once: it
+rasterizes each view (geometry and camera fixed), and for hard-mode per-pixel Phong shading
+it goes one step further and keeps, for every pixel that is drawn and has weight, the
+interpolated world-space point, unit normal, view direction and object index. A residual
+evaluation is then the Phong model at those points and nothing else. Other shading modes and
+soft mode keep the Fragments and re-run shading and blending (`_shade_impl`); with the camera
+free (soft mode) every evaluation rasterizes again.
+
+`residuals(theta, problem)` is pure and traceable: jit, jvp, vmap (over problems of one
+structure, e.g. many targets) all apply.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from diffphong.camera import view_direction
+from diffphong.errors import DiffphongError
+from diffphong.raster import Fragments
+from diffphong.render import _shade_impl, rasterize
+from diffphong.scene import Scene
+from diffphong.numerics import safe_normalize
+from diffphong.shading import Geometry, phong, scene_geometry
+
+from .params import Layout, apply
+
+
+class View(eqx.Module):
+    """One image of the problem and what its residual needs.
+
+    kind "pixels": `target` (n, 3) and `sqrt_weight` (n, 3) of the n drawn pixels with weight,
+        `points`, `normals`, `view_dirs` (n, 3, world space) and `object_index` (n,).
+    kind "image": `target`, `sqrt_weight` (H, W, 3), `geometry` and `fragments` (fixed).
+    kind "raster": `target`, `sqrt_weight` (H, W, 3); the scene is rasterized every time.
+    `background` (scalar) is the sum of squared weighted residuals of the pixels a "pixels"
+    view leaves out (they show the background whatever the parameters), so that costs are
+    comparable between kinds.
+    """
+    target: Array
+    sqrt_weight: Array
+    background: Array
+    points: Array | None = None
+    normals: Array | None = None
+    view_dirs: Array | None = None
+    object_index: Array | None = None
+    geometry: Geometry | None = None
+    fragments: Fragments | None = None
+    kind: str = eqx.field(static=True, default="pixels")
+
+
+class Problem(eqx.Module):
+    """A fitting problem: the base scenes (one per view), their cached views, and the static
+    layout of theta. A pytree of arrays with static structure: problems built from scenes of
+    one structure and targets of one size can be stacked and vmapped."""
+    scenes: tuple[Scene, ...]
+    views: tuple[View, ...]
+    layout: Layout = eqx.field(static=True)
+
+    @property
+    def num_residuals(self) -> int:
+        return sum(int(np.prod(v.target.shape)) for v in self.views)
+
+
+def _view_residual(scene: Scene, view: View) -> Float[Array, " N"]:
+    if view.kind == "pixels":
+        colour = phong(scene, view.points, view.normals, view.view_dirs, view.object_index)
+        return jnp.ravel((colour - view.target) * view.sqrt_weight)
+    if view.kind == "image":
+        image = _shade_impl(scene, view.geometry, view.fragments)
+    else:
+        image = _shade_impl(scene, scene_geometry(scene), rasterize(scene))
+    return jnp.ravel((image - view.target) * view.sqrt_weight)
+
+
+def residuals(theta: Float[Array, " P"], problem: Problem) -> Float[Array, " N"]:
+    """Weighted residuals (model - target) * sqrt(weight) of every view, concatenated."""
+    parts = [_view_residual(apply(problem.layout, theta, s), v)
+             for s, v in zip(problem.scenes, problem.views)]
+    return jnp.concatenate(parts)
+
+
+def cost(theta: Float[Array, " P"], problem: Problem) -> Float[Array, ""]:
+    """Sum of squared weighted residuals over every pixel of every view (background included)."""
+    r = residuals(theta, problem)
+    return jnp.sum(r * r) + sum(v.background for v in problem.views)
+
+
+def _needs_raster(layout: Layout) -> bool:
+    return any(u.kind == "camera" for u in layout.units)
+
+
+def _pixel_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
+    """Per-pixel points, normals and view directions of the drawn pixels with weight."""
+    geometry = scene_geometry(scene)
+    valid = np.asarray(fragments.valid[..., 0])
+    keep = valid & np.any(np.asarray(sqrt_w) > 0, axis=-1)
+    rows, cols = np.nonzero(keep)
+    face = fragments.face[rows, cols, 0]
+    bary = fragments.bary[rows, cols, 0][..., None]
+    corners = geometry.faces[face]
+    points = jnp.sum(bary * geometry.vertices[corners], -2)
+    normals = safe_normalize(jnp.sum(bary * geometry.vertex_normals[corners], -2))
+    rest = ~valid
+    bg = (np.asarray(scene.background)[None, None, :] - np.asarray(target)) * np.asarray(sqrt_w)
+    background = jnp.asarray(np.sum(np.where(rest[..., None], bg, 0.0) ** 2), points.dtype)
+    return View(target=jnp.asarray(target[rows, cols], points.dtype),
+                sqrt_weight=jnp.asarray(sqrt_w[rows, cols], points.dtype),
+                background=background, points=points, normals=normals,
+                view_dirs=view_direction(scene.camera, points),
+                object_index=geometry.face_object[face], kind="pixels")
+
+
+def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
+                  sqrt_weights: Sequence) -> Problem:
+    """Rasterizes each scene once and caches what its residual needs (see the module doc).
+
+    `targets[i]` and `sqrt_weights[i]` are (H, W, 3) arrays for `scenes[i]`, already checked.
+    """
+    views = []
+    dtype = jnp.result_type(float)
+    for scene, target, sqrt_w in zip(scenes, targets, sqrt_weights):
+        target = np.asarray(target, np.float64)
+        sqrt_w = np.asarray(sqrt_w, np.float64)
+        if _needs_raster(layout):
+            rasterize(scene)  # sizes the binning capacities before the solver traces it
+            views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),
+                              jnp.zeros((), dtype), kind="raster"))
+            continue
+        fragments = rasterize(scene)
+        if scene.raster.mode == "hard" and scene.shading == "phong":
+            views.append(_pixel_view(scene, fragments, target, sqrt_w))
+        else:
+            views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),
+                              jnp.zeros((), dtype), geometry=scene_geometry(scene),
+                              fragments=fragments, kind="image"))
+    if sum(int(np.prod(v.target.shape)) for v in views) <= layout.size:
+        raise DiffphongError(f"the targets have {sum(int(np.prod(v.target.shape)) for v in views)} "
+                             f"weighted pixel values on the objects, not more than the "
+                             f"{layout.size} free numbers: nothing to fit (is the mask empty, or "
+                             "the object outside the image?)")
+    return Problem(tuple(scenes), tuple(views), layout)

@@ -1,0 +1,219 @@
+"""Which scene leaves are free, and the unconstrained vector the solver works in.
+
+A *unit* is one free leaf of the scene pytree: `objects[1].diffuse` (a triple),
+`attenuation_k` (a number), `lights[0].position` (a triple), ... The user names groups of
+units: `diffuse` means the diffuse coefficient of every object, `light_position` the position
+of every light; `objects[1].diffuse` or `lights[0].position` name one. When several scenes are
+fitted together (views, lighting setups of one object), a unit with the same key is one
+parameter shared by all of them; its start is taken from the first scene.
+
+The solver sees one flat vector `theta`. Positive quantities (coefficients, shininess, k,
+intensities, ambient light, field of view) are stored as their logarithm, so no step can
+leave the valid range; positions are stored as they are.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Callable, NamedTuple, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from diffphong.errors import DiffphongError
+from diffphong.scene import Scene
+
+MATERIAL_NAMES = ("ambient", "diffuse", "specular", "shininess")
+LIGHT_NAMES = {"light_position": "position", "light_intensity": "intensity"}
+SCENE_NAMES = ("attenuation_k", "ambient_light")
+CAMERA_NAMES = ("eye", "target", "fov_y_deg")
+GROUP_NAMES = MATERIAL_NAMES + tuple(LIGHT_NAMES) + SCENE_NAMES
+#: coefficients the image is linear in (for fixed exponent, k and lights)
+LINEAR_FIELDS = ("ambient", "diffuse", "specular")
+#: smallest start value of a positive parameter (its logarithm must be finite)
+POSITIVE_FLOOR = 1e-8
+
+_OBJECT = re.compile(r"^objects\[(\d+)\]\.(?:material\.)?(\w+)$")
+_LIGHT = re.compile(r"^lights\[(\d+)\]\.(?:light_)?(\w+)$")
+_CAMERA = re.compile(r"^camera\.(\w+)$")
+
+
+class Unit(NamedTuple):
+    """One free leaf. `key` is its canonical name (e.g. "objects[0].diffuse"), `group` the
+    name the user gave (e.g. "diffuse"), `offset`/`size` its slice of theta, `log` whether
+    theta holds its logarithm, `field` the kind of quantity ("diffuse", "position", ...)."""
+    key: str
+    group: str
+    kind: str        # "object", "light", "scene" or "camera"
+    index: int       # object or light index (-1 for scene and camera leaves)
+    field: str
+    shape: tuple
+    offset: int
+    log: bool
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=int))
+
+
+class Layout(NamedTuple):
+    """The static description of theta: its units in order, and the user's group names."""
+    units: tuple[Unit, ...]
+    groups: tuple[str, ...]
+
+    @property
+    def size(self) -> int:
+        return sum(u.size for u in self.units)
+
+    def labels(self) -> list[str]:
+        """One label per entry of theta, e.g. "objects[0].diffuse[1]"."""
+        out = []
+        for u in self.units:
+            out += [u.key] if u.shape == () else [f"{u.key}[{i}]" for i in range(u.size)]
+        return out
+
+
+def accessor(unit: Unit) -> Callable[[Scene], object]:
+    if unit.kind == "object":
+        return lambda s: getattr(s.objects[unit.index].material, unit.field)
+    if unit.kind == "light":
+        return lambda s: getattr(s.lights[unit.index], unit.field)
+    if unit.kind == "camera":
+        return lambda s: getattr(s.camera, unit.field)
+    return lambda s: getattr(s, unit.field)
+
+
+def _split(free) -> list[str]:
+    names = free.split(",") if isinstance(free, str) else list(free)
+    names = [n.strip() for n in names if isinstance(n, str) and n.strip()]
+    if not isinstance(free, str) and any(not isinstance(n, str) for n in free):
+        raise DiffphongError(f"free parameters: expected names (strings), got {free!r}")
+    if not names:
+        raise DiffphongError("free parameters: nothing is free; name at least one of "
+                             + ", ".join(GROUP_NAMES))
+    return names
+
+
+def _units_of(name: str, scene: Scene) -> list[tuple[str, int, str]]:
+    """(kind, index, field) of each leaf that `name` means in `scene`."""
+    n_obj, n_light = len(scene.objects), len(scene.lights)
+    if name in MATERIAL_NAMES:
+        return [("object", i, name) for i in range(n_obj)]
+    if name in LIGHT_NAMES:
+        if n_light == 0:
+            raise DiffphongError(f"free parameters: {name}: the scene has no lights")
+        return [("light", i, LIGHT_NAMES[name]) for i in range(n_light)]
+    if name in SCENE_NAMES:
+        return [("scene", -1, name)]
+    m = _OBJECT.match(name)
+    if m:
+        i, field = int(m.group(1)), m.group(2)
+        if field not in MATERIAL_NAMES:
+            raise DiffphongError(f"free parameters: {name}: {field!r} is not one of "
+                                 + ", ".join(MATERIAL_NAMES))
+        if i >= n_obj:
+            raise DiffphongError(f"free parameters: {name}: the scene has {n_obj} object(s)")
+        return [("object", i, field)]
+    m = _LIGHT.match(name)
+    if m:
+        i, field = int(m.group(1)), m.group(2)
+        if field not in ("position", "intensity"):
+            raise DiffphongError(f"free parameters: {name}: {field!r} is not position or intensity")
+        if i >= n_light:
+            raise DiffphongError(f"free parameters: {name}: the scene has {n_light} light(s)")
+        return [("light", i, field)]
+    m = _CAMERA.match(name)
+    if m:
+        if m.group(1) not in CAMERA_NAMES:
+            raise DiffphongError(f"free parameters: {name}: the camera's free fields are "
+                                 + ", ".join("camera." + c for c in CAMERA_NAMES))
+        if scene.raster.mode != "soft":
+            raise DiffphongError(f"free parameters: {name}: the camera can only be fitted in "
+                                 "soft raster mode (raster.mode \"soft\"); hard mode has no "
+                                 "gradient at silhouettes")
+        return [("camera", -1, m.group(1))]
+    raise DiffphongError(f"free parameters: unknown name {name!r}; allowed: "
+                         + ", ".join(GROUP_NAMES)
+                         + ", objects[I].<ambient|diffuse|specular|shininess>, "
+                           "lights[I].<position|intensity>, camera.<eye|target|fov_y_deg>")
+
+
+def _key(kind: str, index: int, field: str) -> str:
+    if kind == "object":
+        return f"objects[{index}].{field}"
+    if kind == "light":
+        return f"lights[{index}].{field}"
+    return f"camera.{field}" if kind == "camera" else field
+
+
+def make_layout(free: str | Sequence[str], scenes: Sequence[Scene]) -> Layout:
+    """Parses the free names against every scene (raising DiffphongError on an unknown name,
+    an index out of range, k that is null, nothing free) and lays out theta."""
+    names = _split(free)
+    units, seen, offset = [], set(), 0
+    for name in dict.fromkeys(names):
+        per_scene = [_units_of(name, s) for s in scenes]
+        if any(p != per_scene[0] for p in per_scene[1:]):
+            raise DiffphongError(f"free parameters: {name} means different leaves in the given "
+                                 "scenes (they differ in their numbers of objects or lights); "
+                                 "name them one by one, e.g. objects[0].diffuse")
+        for kind, index, field in per_scene[0]:
+            key = _key(kind, index, field)
+            if key in seen:
+                raise DiffphongError(f"free parameters: {key} is named twice (via {name})")
+            seen.add(key)
+            if field == "attenuation_k" and any(s.attenuation_k is None for s in scenes):
+                raise DiffphongError("free parameters: attenuation_k is null in the scene (no "
+                                     "attenuation); give it a number to fit it")
+            leaf = np.asarray(accessor(Unit(key, name, kind, index, field, (), 0, False))(scenes[0]))
+            unit = Unit(key, name, kind, index, field, tuple(leaf.shape), offset,
+                        field not in ("position", "eye", "target"))
+            units.append(unit)
+            offset += unit.size
+    return Layout(tuple(units), tuple(dict.fromkeys(names)))
+
+
+def to_theta(layout: Layout, scene: Scene) -> jnp.ndarray:
+    """The unconstrained vector holding `scene`'s values of the free leaves."""
+    parts = []
+    for u in layout.units:
+        x = jnp.ravel(jnp.asarray(accessor(u)(scene)))
+        parts.append(jnp.log(jnp.maximum(x, POSITIVE_FLOOR)) if u.log else x)
+    return jnp.concatenate(parts)
+
+
+def constrained(layout: Layout, theta) -> jnp.ndarray:
+    """theta mapped to the parameters' own values (exp of the log-stored ones)."""
+    log_mask = np.concatenate([np.full(u.size, u.log) for u in layout.units])
+    return jnp.where(log_mask, jnp.exp(jnp.where(log_mask, theta, 0.0)), theta)
+
+
+def unconstrained(layout: Layout, x) -> jnp.ndarray:
+    log_mask = np.concatenate([np.full(u.size, u.log) for u in layout.units])
+    return jnp.where(log_mask, jnp.log(jnp.maximum(jnp.where(log_mask, x, 1.0), POSITIVE_FLOOR)), x)
+
+
+def dx_dtheta(layout: Layout, theta) -> jnp.ndarray:
+    """Derivative of each constrained value with respect to its theta entry (the delta method)."""
+    log_mask = np.concatenate([np.full(u.size, u.log) for u in layout.units])
+    return jnp.where(log_mask, constrained(layout, theta), 1.0)
+
+
+def apply(layout: Layout, theta, scene: Scene) -> Scene:
+    """`scene` with its free leaves set from theta (differentiable in theta)."""
+    x = constrained(layout, theta)
+    values = [x[u.offset:u.offset + u.size].reshape(u.shape).astype(jnp.asarray(accessor(u)(scene)).dtype)
+              for u in layout.units]
+    accessors = [accessor(u) for u in layout.units]
+    return eqx.tree_at(lambda s: [a(s) for a in accessors], scene, values)
+
+
+def grouped(layout: Layout, flat) -> dict[str, object]:
+    """Per user name: the unit's slice of `flat` shaped like its parameter, or a list of those
+    where the name covers several objects or lights (`diffuse` with two objects)."""
+    flat = np.asarray(flat)
+    out: dict[str, list] = {g: [] for g in layout.groups}
+    for u in layout.units:
+        out[u.group].append(flat[u.offset:u.offset + u.size].reshape(u.shape))
+    return {g: (v[0] if len(v) == 1 else v) for g, v in out.items()}

@@ -1,0 +1,226 @@
+"""The pure solver core: linear start for the coefficients, optimistix, multi-start.
+
+`solve_problem(problem, theta0, config) -> (theta, stats)` is a pure function of arrays
+(no printing, no timing, no Python branching on values): jit it, or `jax.vmap` it over
+problems of one structure (stack the problems' array leaves with `jax.tree.map(jnp.stack,
+...)`, `in_axes=(0, 0, None)`) or over starts (`in_axes=(None, 0, None)`). `config` is all
+static. With `config.verbose` the solver reports every step through `jax.debug.callback`
+to the sink installed by `progress_sink` (used by `fitting.fit`; leave it off under vmap).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from .objective import Problem, cost, residuals
+from .params import LINEAR_FIELDS, POSITIVE_FLOOR, Layout, constrained, unconstrained
+
+SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
+#: optimistix's result names, indexed by their integer codes (stats["result"])
+RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
+_RESULT_WORDS = {"successful": "successful", "nonlinear_max_steps_reached": "max_steps_reached",
+                 "max_steps_reached": "max_steps_reached", "nonfinite": "nonfinite",
+                 "nonlinear_divergence": "diverged"}
+
+
+def result_name(code: int) -> str:
+    """The short result string of FitResult.result for an optimistix result code."""
+    name = RESULT_NAMES.get(int(code), "failed")
+    return _RESULT_WORDS.get(name, name)
+
+
+class SolverConfig(eqx.Module):
+    """Static solver settings. `rtol`/`atol` are optimistix's Cauchy termination tolerances on
+    the change of theta and of the residual; they are raised to a few ulps of the working
+    dtype (float32 cannot meet 1e-10). `linear_init`: solve the linear least-squares problem
+    in the ambient/diffuse/specular coefficients before the nonlinear solve."""
+    solver: str = eqx.field(static=True, default="lm")
+    rtol: float = eqx.field(static=True, default=1e-10)
+    atol: float = eqx.field(static=True, default=1e-12)
+    max_steps: int = eqx.field(static=True, default=100)
+    linear_init: bool = eqx.field(static=True, default=True)
+    verbose: bool = eqx.field(static=True, default=False)
+
+
+#: consecutive rejected steps after which a Gauss-Newton-type solve stops: the trust region
+#: (or line search) has shrunk by 4**12 (2**12) without any decrease of the cost, which at the
+#: solution happens once the residual is at rounding level and no Cauchy test can pass
+STALL_STEPS = 12
+
+
+class GaussNewtonFamily(optx.AbstractGaussNewton):
+    """Levenberg-Marquardt, Gauss-Newton (with a backtracking Armijo line search, so that it
+    does not overshoot from a far start) or dogleg: optimistix's composition of a descent and
+    a search, plus a stop after `stall` consecutive rejected steps."""
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: optx.AbstractDescent
+    search: optx.AbstractSearch
+    verbose: Callable
+    stall: int = eqx.field(static=True, default=STALL_STEPS)
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        return done | (state.num_steps_since_acceptance >= self.stall), result
+
+
+def make_solver(config: SolverConfig, dtype=None):
+    """The optimistix solver of `config`. The Gauss-Newton family solves its linear systems
+    through the normal equations (J^T J is P x P for P free numbers): lineax's QR of the tall
+    Jacobian costs 10-40 times more per step here. Cholesky, not SVD: lineax's SVD drops
+    singular values below eps * P of the largest, and J^T J of an ordinary 11-parameter
+    fit in float32 has some (Gauss-Newton then stalls far from the solution)."""
+    eps = float(jnp.finfo(dtype or jnp.result_type(float)).eps)
+    # The Cauchy test needs the change of every residual below atol + rtol * |r|: with
+    # noise-free targets |r| reaches rounding, so atol must be at least a few ulps.
+    rtol, atol = max(config.rtol, 30 * eps), max(config.atol, 10 * eps)
+    verbose = _verbose_hook if config.verbose else _no_verbose
+    if config.solver == "bfgs":
+        return optx.BFGS(rtol, atol, verbose=verbose)
+    if config.solver == "lm":
+        descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        search = optx.ClassicalTrustRegion()
+    elif config.solver == "gauss-newton":
+        descent = optx.NewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        search = optx.BacktrackingArmijo()
+    elif config.solver == "dogleg":
+        descent = optx.DoglegDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        search = optx.ClassicalTrustRegion()
+    else:
+        raise ValueError(f"solver {config.solver!r} is not one of {', '.join(SOLVERS)}")
+    return GaussNewtonFamily(rtol, atol, optx.max_norm, descent, search, verbose)
+
+
+# ------------------------------------------------------------------- progress reporting
+
+_SINKS: list = []
+
+
+def _emit(loss_this, loss_accepted, y, y_accepted):
+    if _SINKS:
+        _SINKS[-1](float(loss_this), float(loss_accepted),
+                   float(np.max(np.abs(np.asarray(y) - np.asarray(y_accepted)), initial=0.0)))
+
+
+def _no_verbose(**kwargs):
+    del kwargs
+
+
+def _verbose_hook(**kwargs):
+    """optimistix's `verbose` callable: forwards each step's numbers to the active sink."""
+    jax.debug.callback(_emit, kwargs["loss_this_step"][1], kwargs["loss_last_accepted_step"][1],
+                       kwargs["y"][1], kwargs["y_last_accepted_step"][1], ordered=True)
+
+
+@contextlib.contextmanager
+def progress_sink(callback):
+    """While active, verbose solves call `callback(loss_this_step, loss_accepted, step)`
+    (losses are optimistix's 0.5 * sum of squares; step is max |delta theta|)."""
+    _SINKS.append(callback)
+    try:
+        yield
+    finally:
+        _SINKS.pop()
+
+
+# ------------------------------------------------------------------- linear start
+
+
+def coefficient_indices(layout: Layout) -> np.ndarray:
+    """Entries of theta that hold ambient, diffuse or specular coefficients."""
+    return np.concatenate([np.arange(u.offset, u.offset + u.size) for u in layout.units
+                           if u.kind == "object" and u.field in LINEAR_FIELDS] or
+                          [np.zeros(0, int)])
+
+
+def linear_init(problem: Problem, theta: jax.Array) -> jax.Array:
+    """theta with its coefficients replaced by the least-squares solution for the others fixed.
+
+    The weighted residual is affine in the (constrained) coefficients c: r(c) = A c + b,
+    with A from one forward-mode Jacobian. Entries the solution makes non-positive (or
+    non-finite) keep their start. Pure; a no-op when no coefficient is free.
+    """
+    idx = coefficient_indices(problem.layout)
+    if idx.size == 0:
+        return theta
+    layout = problem.layout
+    x0 = constrained(layout, theta)
+
+    def r_of(c):
+        return residuals(unconstrained(layout, x0.at[idx].set(c)), problem)
+
+    c0 = x0[idx]
+    a = jax.jacfwd(r_of)(c0)
+    b = r_of(c0) - a @ c0
+    c, *_ = jnp.linalg.lstsq(a, -b)
+    c = jnp.where(jnp.isfinite(c) & (c > POSITIVE_FLOOR), c, c0)
+    return unconstrained(layout, x0.at[idx].set(c))
+
+
+# ------------------------------------------------------------------- the pure core
+
+
+def _residual_fn(theta, problem):
+    return residuals(theta, problem)
+
+
+def solve_problem(problem: Problem, theta0: jax.Array, config: SolverConfig):
+    """Fits theta (the unconstrained vector of `problem.layout`) from `theta0`.
+
+    Returns `(theta, stats)`; stats holds arrays: "steps" (solver iterations), "result"
+    (optimistix result code, see `result_name`), "cost" (sum of squared weighted residuals
+    over all pixels at theta), "start" (theta after the linear initialisation). A solve that
+    ends non-finite returns the start instead (result says "nonfinite"), never NaN values.
+    Pure and traceable: jit it, vmap it (see the module doc).
+    """
+    if config.linear_init:
+        theta0 = linear_init(problem, theta0)
+    solver = make_solver(config, theta0.dtype)
+    options = {} if config.solver == "bfgs" else {"jac": "fwd"}
+    sol = optx.least_squares(_residual_fn, solver, theta0, args=problem, options=options,
+                             max_steps=config.max_steps, throw=False)
+    theta = sol.value
+    final_cost = cost(theta, problem)
+    finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
+    code = jnp.where(finite, sol.result._value, optx.RESULTS.nonfinite._value)
+    theta = jnp.where(finite, theta, theta0)
+    return theta, {"steps": sol.stats["num_steps"], "result": code,
+                   "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
+
+
+def solve_starts(problem: Problem, thetas: jax.Array, config: SolverConfig):
+    """`solve_problem` vmapped over starting points (S, P); returns every start's result."""
+    return jax.vmap(solve_problem, in_axes=(None, 0, None))(problem, thetas, config)
+
+
+def multistart_thetas(problem: Problem, theta0: jax.Array, n: int, key: jax.Array) -> jax.Array:
+    """theta0 and `n` more starts: shininess log-uniform in [2, 200]; each free light position
+    at its own distance from the objects' centre, in a random direction on the camera's side."""
+    layout, scene = problem.layout, problem.scenes[0]
+    centre = jnp.mean(jnp.concatenate([o.mesh.vertices for o in scene.objects]), axis=0)
+    towards_eye = scene.camera.eye - centre
+    starts = [theta0]
+    for k in jax.random.split(key, n):
+        theta = theta0
+        for u, uk in zip(layout.units, jax.random.split(k, len(layout.units))):
+            if u.field == "shininess":
+                theta = theta.at[u.offset].set(jax.random.uniform(uk, (), theta.dtype,
+                                                                  math.log(2.0), math.log(200.0)))
+            elif u.kind == "light" and u.field == "position":
+                p0 = theta0[u.offset:u.offset + 3]
+                d = jax.random.normal(uk, (3,), theta.dtype)
+                d = d / jnp.linalg.norm(d)
+                d = jnp.where(jnp.dot(d, towards_eye) < 0, -d, d)
+                theta = theta.at[u.offset:u.offset + 3].set(centre + jnp.linalg.norm(p0 - centre) * d)
+        starts.append(theta)
+    return jnp.stack(starts)

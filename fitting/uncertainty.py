@@ -1,0 +1,124 @@
+"""Standard errors and the identifiability report at a solution.
+
+Identifiability. The Jacobian is taken in *relative* units: for a positive parameter x the
+column is dr/d(log x) (the image change per 100% change of x); for a position, dr/dp times
+its distance to the objects' centre. Divided by the norm M of the weighted model image, its
+singular values s_i say by what fraction of the image a unit relative change along the right
+singular vector v_i changes the image. A direction is unidentifiable when
+
+    s_i < tol * M        (the images barely depend on it: an exact product such as
+                          ambient * ambient_light gives s_i ~ rounding; k of a far light
+                          gives s_i ~ k / d), or
+    s_i < sigma          (its relative standard error exceeds 100%: noise hides it),
+
+with sigma^2 = sum(r^2) / (n_residuals - n_params). The parameters with a large entry in v_i
+are flagged together, with a message in words.
+
+Standard errors (the delta method): cov = sigma^2 (J^T J)^-1 with J = dr/dx in the parameters'
+own units (x = exp(theta) for log-stored ones), over the identifiable parameters only (the
+flagged ones held at their fitted values). Flagged ones are reported as "unidentifiable".
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .objective import Problem, residuals
+from .params import Layout, constrained, dx_dtheta
+
+UNIDENTIFIABLE = "unidentifiable"
+#: default relative-sensitivity threshold (see the module doc)
+TOLERANCE = 1e-3
+_MEMBER = 0.2
+
+
+def _length_scale(problem: Problem, layout: Layout, x: np.ndarray) -> np.ndarray:
+    """Per theta entry: |x| for positive parameters, a distance for positions."""
+    scene = problem.scenes[0]
+    centre = np.mean(np.concatenate([np.asarray(o.mesh.vertices) for o in scene.objects]), 0)
+    scale = np.abs(x).copy()
+    for u in layout.units:
+        if not u.log:
+            p = x[u.offset:u.offset + u.size]
+            ref = np.asarray(scene.camera.target) if u.kind == "camera" else centre
+            scale[u.offset:u.offset + u.size] = max(np.linalg.norm(p - ref), 1e-12)
+    return scale
+
+
+def _words(keys: list[str], labels: list[str], layout: Layout) -> str:
+    fields = {layout.units[[u.key for u in layout.units].index(k)].field for k in keys}
+    names = " and ".join(labels) if len(labels) <= 2 else ", ".join(labels)
+    if "attenuation_k" in fields:
+        return (f"{names}: the light is far from the surface compared with attenuation_k, so "
+                "1/(d + k) is almost the same at every pixel and k cannot be told apart from "
+                "the light's brightness; fix attenuation_k (or use null)")
+    if fields == {"ambient", "ambient_light"}:
+        return (f"{names}: the images depend only on the product ambient_light * ambient "
+                "(per channel); fix one of them")
+    if "intensity" in fields and fields & {"diffuse", "specular", "ambient"}:
+        return (f"{names}: the images depend only on the products of the light intensity and "
+                "the coefficients; fix the intensity or the coefficients")
+    if len(keys) == 1:
+        return f"{names}: the images (almost) do not depend on it"
+    return f"{names}: the images cannot separate these parameters (they act together)"
+
+
+def residuals_and_jacobian(problem: Problem, theta):
+    """(r, dr/dtheta) at theta: pure, jit it (forward mode, one column per free number)."""
+    return residuals(theta, problem), jax.jacfwd(residuals)(theta, problem)
+
+
+def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -> dict:
+    """Standard errors, covariance and the identifiability report at theta (NumPy results).
+    `r`, `jac`: residuals_and_jacobian(problem, theta) where already computed."""
+    layout = problem.layout
+    theta = jnp.asarray(theta)
+    if r is None or jac is None:
+        r, jac = residuals_and_jacobian(problem, theta)
+    jac = np.asarray(jac, np.float64)   # dr/dtheta
+    r = np.asarray(r, np.float64)
+    x = np.asarray(constrained(layout, theta), np.float64)
+    jac_x = jac / np.asarray(dx_dtheta(layout, theta), np.float64)        # dr/dx
+    n, p = jac.shape
+    model = np.concatenate([np.ravel(np.asarray(v.target * v.sqrt_weight)) for v in problem.views]) + r
+    norm = max(float(np.linalg.norm(model)), 1e-300)
+    sigma2 = float(r @ r) / max(n - p, 1)
+    rel = jac_x * _length_scale(problem, layout, x)
+    _, s, vt = np.linalg.svd(rel, full_matrices=False)
+    labels = layout.labels()
+    entry_unit = [u.key for u in layout.units for _ in range(u.size)]
+    groups: dict[tuple, list] = {}
+    flagged = np.zeros(p, bool)
+    for si, v in zip(s, vt):
+        if si >= tol * norm and si >= np.sqrt(sigma2):
+            continue
+        members = np.nonzero(np.abs(v) >= _MEMBER * np.max(np.abs(v)))[0]
+        flagged[members] = True
+        keys = tuple(dict.fromkeys(entry_unit[j] for j in members))
+        groups.setdefault(keys, []).extend(labels[j] for j in members)
+    for k, u in enumerate(layout.units):  # a unit is reported as a whole
+        if flagged[u.offset:u.offset + u.size].any():
+            flagged[u.offset:u.offset + u.size] = True
+    unidentifiable = [{"parameters": list(keys), "message": _words(list(keys), sorted(set(lab)), layout)}
+                      for keys, lab in groups.items()]
+    keep = ~flagged
+    se = np.full(p, np.nan)
+    cov = np.full((p, p), np.nan)
+    if keep.any():
+        jk = jac_x[:, keep]
+        inv = np.linalg.pinv(jk.T @ jk)
+        cov[np.ix_(keep, keep)] = sigma2 * inv
+        se[keep] = np.sqrt(np.maximum(np.diag(cov)[keep], 0.0))
+    smin = float(s[-1]) if s.size else 0.0
+    return {
+        "standard_errors": se, "covariance": cov, "flagged": flagged, "sigma": np.sqrt(sigma2),
+        "n_residuals": n, "jacobian": jac_x,
+        "identifiability": {
+            "singular_values": [float(v / norm) for v in s],
+            "condition_number": float(s[0] / smin) if smin > 0 else "infinite",
+            "tolerance": tol,
+            "unidentifiable": unidentifiable,
+        },
+    }
