@@ -31,9 +31,16 @@ class Checks:
     def below(self, what: str, value: float, limit: float) -> None:
         self.items.append((what, float(value), float(limit), bool(value <= limit)))
 
+    def true(self, what: str, holds: bool) -> None:
+        """A yes/no claim; `what` is phrased as a question ending in "?"."""
+        self.items.append((what, float(bool(holds)), 1.0, bool(holds)))
+
     def report(self) -> bool:
+        print("checks:")
         for what, value, limit, holds in self.items:
-            print(f"  [{'ok' if holds else 'FAILED'}] {what}: {value:.3g} <= {limit:.3g}")
+            claim = what if (value, limit) in ((0.0, 1.0), (1.0, 1.0)) and what.endswith("?") \
+                else f"{what}: {value:.3g} <= {limit:.3g}"
+            print(f"  [{'ok' if holds else 'FAILED'}] {claim}")
         return all(item[3] for item in self.items)
 
 
@@ -55,3 +62,45 @@ def srgb(image) -> np.ndarray:
 def relative_error(value, truth) -> float:
     value, truth = np.asarray(value, float), np.asarray(truth, float)
     return float(np.linalg.norm(value - truth) / max(np.linalg.norm(truth), 1e-12))
+
+
+def setup_path() -> None:
+    """Puts the repository root first on sys.path, so that an example runs from a checkout
+    whether or not the package is installed."""
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if root not in sys.path:
+        sys.path.insert(1, root)
+
+
+def image_row(images, titles, path: str, scale: float = 2.2) -> None:
+    """Writes linear images side by side with titles as one PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(images), figsize=(scale * len(images), scale + 0.3),
+                             dpi=100, squeeze=False, layout="constrained")
+    for ax, image, title in zip(axes[0], images, titles):
+        ax.imshow(srgb(image), interpolation="nearest")
+        ax.set_title(title, fontsize=8)
+        ax.axis("off")
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def table(names, truth: dict, fitted: dict, errors: dict) -> float:
+    """Prints truth, fitted value, standard error and relative error per parameter;
+    returns the largest relative error (of a parameter's vector, |fit - truth| / |truth|)."""
+    print(f"{'parameter':<16} {'truth':>24} {'fitted':>24} {'std. error':>10} {'rel. error':>10}")
+    worst = 0.0
+    for name in names:
+        t, f = np.asarray(truth[name], float), np.asarray(fitted[name], float)
+        se = errors.get(name)
+        se_text = se if isinstance(se, str) else f"{float(np.max(se)):.1e}"
+        rel = relative_error(f, t)
+        worst = max(worst, rel)
+        fmt = lambda x: np.array2string(np.atleast_1d(x), precision=4, separator=",")  # noqa: E731
+        print(f"{name:<16} {fmt(t):>24} {fmt(f):>24} {se_text:>10} {rel:>10.1e}")
+    return worst
