@@ -396,8 +396,15 @@ def _sigmoid(x):
     return np.where(x >= 0, 1 / (1 + e), e / (1 + e))
 
 
-def render_soft(scene_dict: dict, base_dir, chunk: int = 256) -> np.ndarray:
-    """SoftRas aggregation over every drawn (clipped) triangle piece: (H, W, 3) float64."""
+def render_soft(scene_dict: dict, base_dir, chunk: int = 256, return_ties: bool = False,
+                tie_tolerance: float = 1e-5):
+    """SoftRas aggregation over every drawn (clipped) triangle piece: (H, W, 3) float64.
+
+    With ``return_ties`` also a mask (H, W) of the pixels where the K-nearest selection is
+    ambiguous: more than K candidates and the K-th and (K+1)-th depths equal to a relative
+    ``tie_tolerance`` (typically pieces whose clipped barycentrics land on a shared vertex),
+    so that any order of the tied pieces is as right as this one.
+    """
     scene = parse_scene(scene_dict, base_dir)
     camera = scene.camera
     views, piece_barys, piece_faces = soft_pieces(scene)
@@ -409,8 +416,12 @@ def render_soft(scene_dict: dict, base_dir, chunk: int = 256) -> np.ndarray:
     piece_barys, piece_faces = piece_barys[keep], piece_faces[keep]
     pixels = camera.pixel_centres().reshape(-1, 2)
     image = np.tile(scene.background, (len(pixels), 1))
+    ties = np.zeros(len(pixels), dtype=bool)
+    shaped = lambda: ((image.reshape(camera.height, camera.width, 3),
+                       ties.reshape(camera.height, camera.width)) if return_ties
+                      else image.reshape(camera.height, camera.width, 3))
     if len(screen) == 0:
-        return image.reshape(camera.height, camera.width, 3)
+        return shaped()
     K, gamma = scene.faces_per_pixel, scene.gamma
     for start in range(0, len(pixels), chunk):
         p = pixels[start:start + chunk, None, :]  # (N, 1, 2)
@@ -429,8 +440,13 @@ def render_soft(scene_dict: dict, base_dir, chunk: int = 256) -> np.ndarray:
             clipped = clipped / clipped.sum(-1, keepdims=True)
         z = np.sum(clipped * depths[None], -1)  # (N, P)
         candidate = coverage > COVERAGE_MIN
-        order = np.argsort(np.where(candidate, z, np.inf), axis=1, kind="stable")[:, :K]
+        order = np.argsort(np.where(candidate, z, np.inf), axis=1, kind="stable")
         n_idx = np.arange(len(p))[:, None]
+        if order.shape[1] > K:
+            kth, next_ = z[n_idx[:, 0], order[:, K - 1]], z[n_idx[:, 0], order[:, K]]
+            ties[start:start + chunk] = (candidate[n_idx[:, 0], order[:, K]]
+                                         & (next_ - kth <= tie_tolerance * kth))
+        order = order[:, :K]
         selected = candidate[n_idx, order]  # (N, K)
         zn = (camera.far - z[n_idx, order]) / (camera.far - camera.near)
         z_max = np.maximum(np.max(np.where(selected, zn, -np.inf), axis=1), BACKGROUND_EPS)
@@ -445,4 +461,4 @@ def render_soft(scene_dict: dict, base_dir, chunk: int = 256) -> np.ndarray:
         colours = np.where(selected[..., None], colours, 0.0)
         numerator = np.einsum("nk,nkx->nx", weights, colours) + background_weight[:, None] * scene.background
         image[start:start + chunk] = numerator / (weights.sum(1) + background_weight)[:, None]
-    return image.reshape(camera.height, camera.width, 3)
+    return shaped()

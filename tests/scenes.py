@@ -182,7 +182,7 @@ def scene_dict(objects, *, width=48, height=40, background=(0.05, 0.1, 0.15), ca
         "camera": camera if camera is not None else perspective_camera(),
         "ambient_light": 0.2,
         "lights": lights if lights is not None else [
-            {"position": [2.0, 2.0, 3.0], "intensity": 1.0}],
+            {"position": [2.0, 2.0, 3.0], "intensity": 4.0}],
         "attenuation_k": 1.0,
         "objects": [{"mesh": mesh, "material": mat} for mesh, mat in objects],
     }
@@ -213,3 +213,22 @@ def with_changes(scene: dict, **changes) -> dict:
         else:
             scene[key] = value
     return scene
+
+
+# --------------------------------------------------------------------------- comparison
+
+
+def assert_matches_reference(image, reference, *, tolerance, max_fraction, median_max):
+    """At most ``max_fraction`` of pixels differ (max over channels) by more than
+    ``tolerance``, and the median abs difference is below ``median_max``."""
+    assert image.shape == reference.shape
+    difference = np.abs(image.astype(np.float64) - reference)
+    per_pixel = difference.max(-1)
+    fraction = (per_pixel > tolerance).mean()
+    median = np.median(difference)
+    worst = np.unravel_index(np.argmax(per_pixel), per_pixel.shape)
+    message = (f"{fraction:.2%} of pixels off by > {tolerance} (allowed {max_fraction:.1%}), "
+               f"median {median:.2e}; worst at {worst}: renderer {image[worst]}, "
+               f"reference {reference[worst]}")
+    assert fraction <= max_fraction, message
+    assert median < median_max, message
