@@ -1,0 +1,203 @@
+"""fitting.batch and `diffphong fit-batch`.
+
+The sharded batch runs in a subprocess with 2 simulated CPU devices
+(XLA_FLAGS=--xla_force_host_platform_device_count=2): 5 problems of two meshes and two image
+sizes (so problems, images, meshes and drawn-pixel counts are all padded) give, in float64,
+the answers of `fitting.fit` on each problem alone, to rtol 1e-7 on the values (both
+converge to the same optimum; they differ only by rounding inside the solver), and the
+batch's outputs are split over both devices.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import scenes as ts  # noqa: E402
+
+from diffphong.errors import DiffphongError  # noqa: E402
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    from diffphong.render import render
+    from diffphong.scene import load_scene
+    from fitting.fitter import fit
+    from fitting import batch
+
+    folder = sys.argv[1]
+    free = "diffuse,specular,shininess"
+    starts = [load_scene(f"{folder}/start_{i}.json") for i in range(5)]
+    targets = [np.asarray(render(load_scene(f"{folder}/truth_{i}.json"))) for i in range(5)]
+    results = batch.fit_batch(starts, targets, free, linear_init=False)
+
+    # the same batch, by hand, to look at how its outputs are laid out
+    mesh = batch.problem_mesh()
+    prepared = batch.prepare_problems(starts, targets, free)
+    sharding = NamedSharding(mesh, P(batch.AXIS))
+    config = batch._config("lm", 100, 1e-10, 1e-12, False)
+    size = batch.chunk_size(5, None, 2)
+    args = jax.device_put(batch._rows((prepared.problems, prepared.theta0), 0, size), sharding)
+    fn, _ = batch._compiled(mesh, config, *args)
+    theta = fn(*args)["theta"]
+    shards = sorted(theta.addressable_shards, key=lambda s: s.index[0].start)
+    alone = [fit(s, t, free, linear_init=False) for s, t in zip(starts, targets)]
+    out = {
+        "devices": [str(d) for d in jax.devices()],
+        "spec": str(theta.sharding.spec), "shape": list(theta.shape),
+        "shards": [[str(s.device), s.index[0].start, s.index[0].stop] for s in shards],
+        "shards_match": bool(np.allclose(np.concatenate([np.asarray(s.data) for s in shards])[:5],
+                                          np.stack([r.theta for r in results]), rtol=1e-12)),
+        "shapes": list(prepared.shapes),
+        "batch": [{k: np.asarray(v).tolist() for k, v in r.values.items()} for r in results],
+        "batch_se": [{k: np.asarray(v).tolist() for k, v in r.standard_errors.items()} for r in results],
+        "batch_result": [r.result for r in results],
+        "alone": [{k: np.asarray(v).tolist() for k, v in r.values.items()} for r in alone],
+        "alone_se": [{k: np.asarray(v).tolist() for k, v in r.standard_errors.items()} for r in alone],
+        "alone_result": [r.result for r in alone],
+    }
+    print("RESULT" + json.dumps(out))
+""")
+
+TRUTH = [((0.7, 0.5, 0.3), (0.4, 0.4, 0.4), 20.0), ((0.3, 0.6, 0.8), (0.2, 0.3, 0.5), 35.0),
+         ((0.5, 0.5, 0.2), (0.5, 0.2, 0.3), 12.0), ((0.8, 0.3, 0.4), (0.3, 0.3, 0.3), 25.0),
+         ((0.2, 0.4, 0.6), (0.6, 0.5, 0.4), 8.0)]
+
+
+def _write_problems(folder):
+    meshes = {"ico.obj": ts.icosphere(1), "uv.obj": ts.uv_sphere(6, 10)}
+    for i, (diffuse, specular, shininess) in enumerate(TRUTH):
+        mesh, (w, h) = ("ico.obj", (24, 24)) if i < 3 else ("uv.obj", (20, 16))
+        truth = ts.scene_dict([(mesh, ts.material(diffuse=diffuse, specular=specular,
+                                                  shininess=shininess))], width=w, height=h)
+        start = ts.scene_dict([(mesh, ts.material(diffuse=[1.3 * d for d in diffuse],
+                                                  specular=[0.7 * s for s in specular],
+                                                  shininess=1.4 * shininess))], width=w, height=h)
+        ts.write_scene(folder, truth, meshes, name=f"truth_{i}.json")
+        ts.write_scene(folder, start, meshes, name=f"start_{i}.json")
+
+
+def test_two_devices_split_the_batch_and_match_fitting_alone(tmp_path):
+    _write_problems(tmp_path)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_ENABLE_X64="1", TF_CPP_MIN_LOG_LEVEL="3", JAX_PLATFORMS="cpu")
+    script = tmp_path / "run.py"
+    script.write_text(SCRIPT)
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path)], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.split("RESULT", 1)[1])
+    # 5 problems padded to 6 rows, 3 on each of the two devices, in order
+    assert len(out["devices"]) == 2
+    assert out["spec"] in ("P('problems',)", "PartitionSpec('problems',)") and out["shape"][0] == 6
+    assert [s[1:] for s in out["shards"]] == [[0, 3], [3, 6]]
+    assert out["shards"][0][0] != out["shards"][1][0]
+    assert out["shards_match"]
+    # padded to the larger image and mesh
+    assert out["shapes"][:2] == [24, 24]
+    assert out["batch_result"] == out["alone_result"] == ["successful"] * 5
+    for b, a, be, ae, (diffuse, specular, shininess) in zip(
+            out["batch"], out["alone"], out["batch_se"], out["alone_se"], TRUTH):
+        for name in ("diffuse", "specular", "shininess"):
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-7)
+            np.testing.assert_allclose(be[name], ae[name], rtol=1e-4, atol=1e-14)
+        np.testing.assert_allclose(b["diffuse"], diffuse, rtol=1e-6)
+        np.testing.assert_allclose(b["specular"], specular, rtol=1e-6)
+        np.testing.assert_allclose(b["shininess"], shininess, rtol=1e-6)
+
+
+# ------------------------------------------------------------------------ bad input
+
+
+@pytest.fixture
+def two_scenes(tmp_path):
+    from diffphong.scene import load_scene
+
+    mesh = {"ico.obj": ts.icosphere(1)}
+    one = ts.write_scene(tmp_path, ts.scene_dict([("ico.obj", ts.material())], width=16,
+                                                 height=12), mesh, name="one.json")
+    lights = [{"position": [2, 2, 3], "intensity": 1.0}, {"position": [-2, 1, 3], "intensity": 0.5}]
+    two = ts.write_scene(tmp_path, ts.scene_dict([("ico.obj", ts.material())], width=16,
+                                                 height=12, lights=lights), mesh, name="two.json")
+    return load_scene(one), load_scene(two)
+
+
+def test_bad_input_is_one_clear_error(two_scenes):
+    from fitting.batch import fit_batch
+
+    one, two = two_scenes
+    good = np.zeros((12, 16, 3))
+    with pytest.raises(DiffphongError, match=r"b: .*shape \(12, 15, 3\)"):
+        fit_batch([one, one], [good, np.zeros((12, 15, 3))], "diffuse", names=["a", "b"])
+    with pytest.raises(DiffphongError, match="non-finite"):
+        fit_batch([one], [np.full((12, 16, 3), np.nan)], "diffuse")
+    with pytest.raises(DiffphongError, match="mean other leaves"):
+        fit_batch([one, two], [good, good], "light_position")
+    with pytest.raises(DiffphongError, match="unknown name"):
+        fit_batch([one], [good], "glossiness")
+    with pytest.raises(DiffphongError, match="solver"):
+        fit_batch([one], [good], "diffuse", solver="newton")
+    with pytest.raises(DiffphongError, match="2 scenes and 1 targets"):
+        fit_batch([one, one], [good], "diffuse")
+
+
+def test_chunk_size_rounds_up_to_the_devices():
+    from fitting.batch import chunk_size
+
+    assert chunk_size(5, None, 2) == 6
+    assert chunk_size(100, 64, 1) == 64
+    assert chunk_size(100, 63, 2) == 64
+    assert chunk_size(3, 64, 4) == 4
+
+
+def _run_cli(args):
+    from diffphong.cli import main
+
+    return main(["--no-compile-cache", "fit-batch", *args])
+
+
+def test_cli_bad_input_leaves_nothing(tmp_path, capsys):
+    out = tmp_path / "results"
+    assert _run_cli([str(tmp_path / "missing"), "-o", str(out)]) == 2
+    assert "dataset folder not found" in capsys.readouterr().err
+    (tmp_path / "index.json").write_text(json.dumps({"scenes": [{"scene": "a.json"}]}))
+    assert _run_cli([str(tmp_path), "-o", str(out), "--free", "diffuse"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and "needs \"target\"" in err
+    assert _run_cli([str(tmp_path), "-o", str(out), "--batch-size", "0"]) == 2
+    assert "--batch-size" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_folder_of_pairs_needs_targets(tmp_path, capsys):
+    (tmp_path / "a.json").write_text("{}")
+    assert _run_cli([str(tmp_path), "-o", str(tmp_path / "r"), "--free", "diffuse"]) == 2
+    assert "no problems found" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_fits_a_synth_dataset(tmp_path, capsys):
+    from data_synth import write_dataset
+
+    data = tmp_path / "data"
+    write_dataset(data, 3, seed=3, width=24, height=24, mesh_kind="icosphere", progress=False)
+    out = tmp_path / "results"
+    assert _run_cli([str(data), "-o", str(out), "--batch-size", "2", "--quiet"]) == 0
+    rows = (out / "summary.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert len(rows) == 4 and header[:2] == ["name", "result"]
+    for row in rows[1:]:
+        cells = dict(zip(header, row.split(",")))
+        assert cells["result"] == "successful"
+        assert float(cells["max_rel_err"]) < 1e-3
+    fitted = json.loads((out / "scene_0000.json").read_text())
+    assert fitted["fit"]["result"] == "successful" and "truth_errors" in fitted
+    assert os.path.exists(os.path.join(out, fitted["objects"][0]["mesh"]))
