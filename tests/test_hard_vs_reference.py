@@ -51,7 +51,20 @@ def _quads():
     return transformed((vertices, np.asarray(quads)), rotation([1, 0.3, 0], -35))
 
 
+def _ground(**changes):
+    """A sphere on a large floor that reaches behind the eye: floor triangles with corners
+    behind the camera are clipped at the near plane, never drawn from behind."""
+    floor = transformed(grid_plane(20.0, 4), rotation([1, 0, 0], -90), (0.0, -0.8, 0.0))
+    scene = scene_dict([("sphere.obj", material()),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       lights=TWO_LIGHTS, **changes)
+    return scene, {"sphere.obj": icosphere(2, 0.8), "floor.obj": floor}
+
+
 CASES = {
+    "floor-behind-eye": lambda: _ground(),
+    "floor-behind-eye-gouraud-nocull": lambda: _ground(shading="gouraud",
+                                                       cull_backfaces=False),
     "perspective-phong": lambda: _sphere(),
     "perspective-gouraud": lambda: _sphere(shading="gouraud"),
     "perspective-flat": lambda: _sphere(shading="flat"),

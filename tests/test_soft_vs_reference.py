@@ -26,16 +26,21 @@ CAMERAS = {"perspective": perspective_camera(eye=(0.3, 0.5, 3.0)),
            "orthographic": orthographic_camera(eye=(0.3, 0.5, 3.0), ortho_height=2.4)}
 
 
-def _scene(camera, shading, sigma, gamma, faces_per_pixel, cull=True):
+def _scene(camera, shading, sigma, gamma, faces_per_pixel, cull=True, floor=False):
     """A sphere with a tilted square partly in front of it (and crossing it), so that
-    silhouettes, overlaps and depth blending all occur."""
+    silhouettes, overlaps and depth blending all occur; optionally on a floor that reaches
+    behind the eye (clipped at the near plane)."""
     meshes = {"sphere.obj": icosphere(2, 0.8),
               "square.obj": transformed(grid_plane(1.4, 2), rotation([0, 1, 0], 35),
                                         (0.45, 0.1, 0.5))}
-    scene = scene_dict([("sphere.obj", material()),
-                        ("square.obj", material(ambient=[0.05, 0.1, 0.05],
-                                                diffuse=[0.2, 0.6, 0.3], specular=0.6,
-                                                shininess=40.0))],
+    objects = [("sphere.obj", material()),
+               ("square.obj", material(ambient=[0.05, 0.1, 0.05], diffuse=[0.2, 0.6, 0.3],
+                                       specular=0.6, shininess=40.0))]
+    if floor:
+        meshes["floor.obj"] = transformed(grid_plane(20.0, 4), rotation([1, 0, 0], -90),
+                                          (0.0, -0.8, 0.0))
+        objects.append(("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2)))
+    scene = scene_dict(objects,
                        width=40, height=32, camera=camera, lights=LIGHTS, shading=shading,
                        cull_backfaces=cull,
                        raster={"mode": "soft", "sigma": sigma, "gamma": gamma,
@@ -56,6 +61,8 @@ CASES["near-cut-inside-phong-s0.003-g0.01-k8"] = (
     perspective_camera(eye=(0.0, 0.0, 2.6), near=2.0), "phong", 3e-3, 1e-2, 8, False)
 CASES["near-cut-inside-flat-s0.0001-g0.0001-k4"] = (
     perspective_camera(eye=(0.0, 0.0, 2.6), near=2.0), "flat", 1e-4, 1e-4, 4, False)
+CASES["floor-behind-eye-phong-s0.003-g0.01-k8"] = (
+    perspective_camera(eye=(0.3, 0.5, 3.0)), "phong", 3e-3, 1e-2, 8, True, True)
 CASES["far-cut-gouraud-s0.003-g0.0001-k8"] = (
     perspective_camera(eye=(0.3, 0.5, 3.0), far=3.0), "gouraud", 3e-3, 1e-4, 8)
 
