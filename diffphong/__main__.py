@@ -3,9 +3,11 @@
 import os
 import sys
 
-if "TF_CPP_MIN_LOG_LEVEL" not in os.environ:
-    # jaxlib is already loaded by `import diffphong`; its C++ log level is fixed at load time,
-    # so start once more with the level set (see diffphong_cli.py for why).
+if os.environ.get("_DIFFPHONG_LOG_LEVEL_SET") != "1":
+    # jaxlib is already loaded by `import diffphong` (and jax sets its own default log level
+    # then); the C++ log level is fixed at load time, so start once more with it set first
+    # (see diffphong_cli.py for why).
+    os.environ["_DIFFPHONG_LOG_LEVEL_SET"] = "1"
     os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
     os.execv(sys.executable, [sys.executable, "-m", "diffphong", *sys.argv[1:]])
 
