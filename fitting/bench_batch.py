@@ -1,0 +1,115 @@
+"""Fits per second of `fit_batch` against batch size, and of `fitting.fit` in a loop.
+
+`batch_benchmark(sizes, quick)` fits `max(sizes)` small problems (a 32x24 image of a
+320-face sphere; diffuse, specular and shininess free: 7 numbers; noise-free targets of
+random materials, starts 30-40% away). For each size B it times one `fit_batch` call over
+the first B problems after a warm-up call of the same shapes (so compilation is excluded;
+preparation, i.e. rasterizing and padding, and the per-problem analysis are included), and
+it times `fitting.fit` one problem after another (after its own warm-up). Run it as
+``python -m fitting.bench_batch [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+FREE = "diffuse,specular,shininess"
+
+
+def _problems(count: int, folder: str, width: int = 32, height: int = 24):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from data_synth.meshes import icosphere
+    from diffphong.mesh import save_obj
+    from diffphong.render import render
+    from diffphong.scene import scene_from_dict
+
+    vertices, faces = icosphere(2)[:2]
+    mesh_path = os.path.join(folder, "sphere.obj")
+    save_obj(mesh_path, vertices, faces)
+    base = scene_from_dict({
+        "image": {"width": width, "height": height, "background": [0.05, 0.05, 0.1]},
+        "camera": {"eye": [0, 0.3, 3.2], "target": [0, 0, 0], "fov_y_deg": 40.0},
+        "ambient_light": 0.2, "lights": [{"position": [2, 2, 3], "intensity": 2.0}],
+        "attenuation_k": 1.0,
+        "objects": [{"mesh": "sphere.obj", "material": {"ambient": 0.1}}]},
+        os.path.join(folder, "scene.json"))
+    rng = np.random.default_rng(0)
+    where = lambda s: (s.objects[0].material.diffuse, s.objects[0].material.specular,
+                       s.objects[0].material.shininess)
+    starts, targets = [], []
+    for _ in range(count):
+        d, sp, sh = rng.uniform(0.2, 0.9, 3), rng.uniform(0.1, 0.6, 3), rng.uniform(5.0, 50.0)
+        truth = eqx.tree_at(where, base, tuple(jnp.asarray(v, base.background.dtype)
+                                               for v in (d, sp, sh)))
+        targets.append(np.asarray(render(truth)))
+        f = rng.choice([0.65, 1.35], 7) * rng.uniform(0.95, 1.05, 7)
+        starts.append(eqx.tree_at(where, base, tuple(jnp.asarray(v, base.background.dtype) for v in
+                                                     (d * f[:3], sp * f[3:6], sh * f[6]))))
+    return starts, targets
+
+
+def _loop_rate(starts, targets, count: int) -> tuple[float, int]:
+    from fitting.fitter import fit
+
+    fit(starts[0], targets[0], FREE)  # warm-up: compiles
+    begin = time.perf_counter()
+    ok = sum(fit(s, t, FREE).success for s, t in zip(starts[:count], targets[:count]))
+    return count / (time.perf_counter() - begin), ok
+
+
+def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict]:
+    """One dict per batch size: fits_per_second (fit_batch), loop_fits_per_second
+    (fitting.fit one by one), speedup, seconds, compile_seconds, successful, devices."""
+    import jax
+
+    from fitting.batch import fit_batch
+
+    sizes = (1, 4, 16) if quick else tuple(sizes)
+    loop_count = 4 if quick else 16
+    with tempfile.TemporaryDirectory() as folder:
+        starts, targets = _problems(max(max(sizes), loop_count), folder)
+        loop_rate, loop_ok = _loop_rate(starts, targets, loop_count)
+        rows = []
+        for size in sizes:
+            warm = fit_batch(starts[:size], targets[:size], FREE)
+            begin = time.perf_counter()
+            results = fit_batch(starts[:size], targets[:size], FREE)
+            seconds = time.perf_counter() - begin
+            rows.append({"batch_size": size, "fits_per_second": size / seconds,
+                         "loop_fits_per_second": loop_rate,
+                         "speedup": size / seconds / loop_rate, "seconds": seconds,
+                         "compile_seconds": warm[0].compile_seconds,
+                         "successful": sum(r.success for r in results),
+                         "loop_successful": f"{loop_ok}/{loop_count}",
+                         "devices": len(jax.devices())})
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    rows = batch_benchmark(quick=args.quick)
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"{time.strftime('%Y-%m-%d')}")
+    print("| batch | fits/s batch | fits/s loop | speedup | batch s | compile s | ok |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['batch_size']} | {r['fits_per_second']:.2f} | {r['loop_fits_per_second']:.2f} "
+              f"| {r['speedup']:.1f}x | {r['seconds']:.2f} | {r['compile_seconds']:.1f} "
+              f"| {r['successful']}/{r['batch_size']} |")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
