@@ -146,3 +146,15 @@ def test_reference_cases_differ_from_each_other(tmp_path):
                     dict(camera=perspective_camera(near=3.0), cull_backfaces=False)]:
         other = render_hard(with_changes(scene, **changes), tmp_path)
         assert (np.abs(other - base).max(-1) > 1e-3).mean() > 0.02, changes
+
+
+@pytest.mark.parametrize("case", ["two-objects-phong", "near-cut-inside-ortho", "floor-behind-eye"])
+def test_hard_matches_reference_in_float64(tmp_path, x64, case):
+    """With jax_enable_x64 the renderer agrees with the float64 reference to rounding, except
+    at pixel centres that lie on an edge (where either face is right)."""
+    scene, meshes = CASES[case]()
+    path = write_scene(tmp_path, scene, meshes)
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    assert image.dtype == np.float64
+    assert_matches_reference(image, render_hard(scene, tmp_path), tolerance=1e-9,
+                             max_fraction=0.01, median_max=1e-12)

@@ -80,3 +80,16 @@ def test_soft_matches_reference(tmp_path, case):
     assert_matches_reference(image[~ties], reference[~ties], tolerance=1e-4, max_fraction=0.0,
                              median_max=1e-6)
     assert np.median(np.abs(image - reference)) < 1e-6
+
+
+@pytest.mark.parametrize("case", ["perspective-gouraud-s0.003-g0.01-k4",
+                                  "near-cut-inside-flat-s0.0001-g0.0001-k4"])
+def test_soft_matches_reference_in_float64(tmp_path, x64, case):
+    """With jax_enable_x64 the renderer agrees with the float64 reference to rounding."""
+    scene, meshes = _scene(*CASES[case])
+    path = write_scene(tmp_path, scene, meshes)
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    assert image.dtype == np.float64
+    reference, ties = render_soft(scene, tmp_path, return_ties=True)
+    assert_matches_reference(image[~ties], reference[~ties], tolerance=1e-9, max_fraction=0.0,
+                             median_max=1e-12)
