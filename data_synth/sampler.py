@@ -39,7 +39,8 @@ class SceneRanges:
     """Ranges of the random scenes; every pair is (low, high), drawn uniformly unless noted.
 
     Reflectances are per channel (``grey_materials`` draws one value for all three);
-    shininess is drawn log-uniformly. Lights sit at ``light_distance`` from the origin in a
+    shininess is drawn log-uniformly. Meshes are scaled to a bounding radius of 1, so the
+    default camera distances (in those units) show the whole object. Lights sit at ``light_distance`` from the origin in a
     direction within ``light_spread_deg`` of the camera's, so the lit side (and, on round
     meshes, the highlight) faces the camera. ``attenuation_k=None`` writes scenes without
     distance attenuation.
@@ -55,7 +56,7 @@ class SceneRanges:
     light_spread_deg: float = 50.0
     light_intensity: tuple[float, float] = (2.0, 5.0)
     attenuation_k: tuple[float, float] | None = (0.5, 2.0)
-    camera_distance: tuple[float, float] = (3.0, 4.0)
+    camera_distance: tuple[float, float] = (3.2, 4.5)
     camera_elevation_deg: tuple[float, float] = (-20.0, 40.0)
     camera_azimuth_deg: tuple[float, float] = (-180.0, 180.0)
     fov_y_deg: float = 40.0
@@ -135,7 +136,13 @@ def rng_from_seed(seed) -> np.random.Generator:
 
 def mesh_for(kind: str, detail: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The procedural mesh of `kind` (MESH_KINDS) at a detail level (icosphere subdivisions;
-    the other kinds are sized to a similar face count). `seed` shapes the blob."""
+    the other kinds are sized to a similar face count), centred on the origin and scaled so
+    that its farthest vertex is at distance 1. `seed` shapes the blob."""
+    vertices, faces = _raw_mesh(kind, detail, seed)
+    return vertices / np.max(np.linalg.norm(vertices, axis=1)), faces
+
+
+def _raw_mesh(kind: str, detail: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     if kind not in MESH_KINDS:
         raise DiffphongError(f"mesh kind: {kind!r} is not one of {', '.join(MESH_KINDS)}")
     n = 2 ** (detail + 1)  # 4, 8, 16, 32 ... segments
