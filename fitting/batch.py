@@ -98,7 +98,7 @@ def _without_meshes(scene: Scene, shapes: Shapes) -> Scene:
                      faces=StaticArray(np.zeros((1, 3), np.int32)))
     objects = tuple(SceneObject(mesh=mesh, material=o.material) for o in scene.objects)
     scene = dataclasses.replace(scene, objects=objects, width=shapes.width, height=shapes.height)
-    return jax.tree_util.tree_map(np.asarray, scene)
+    return jax.device_get(scene)  # one transfer for every leaf
 
 
 def _padded_view(view: View, s: Shapes) -> View:

@@ -71,7 +71,7 @@ def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict
     (fitting.fit one by one), speedup, seconds, compile_seconds, successful, devices."""
     import jax
 
-    from fitting.batch import fit_batch
+    from fitting import batch
 
     sizes = (1, 4, 16) if quick else tuple(sizes)
     loop_count = 4 if quick else 16
@@ -80,11 +80,22 @@ def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict
         loop_rate, loop_ok = _loop_rate(starts, targets, loop_count)
         rows = []
         for size in sizes:
-            warm = fit_batch(starts[:size], targets[:size], FREE)
+            warm = batch.fit_batch(starts[:size], targets[:size], FREE)
+            # the same steps as fit_batch, timed one by one
+            config, mesh = batch._config("lm", 100, 1e-10, 1e-12, True), batch.problem_mesh()
             begin = time.perf_counter()
-            results = fit_batch(starts[:size], targets[:size], FREE)
-            seconds = time.perf_counter() - begin
+            prepared = batch.prepare_problems(starts[:size], targets[:size], FREE)
+            solve_begin = time.perf_counter()
+            out, _ = batch.solve_prepared(prepared, config, mesh)
+            solve_end = time.perf_counter()
+            results = batch.finish(prepared, out, config, 0.0, 0.0)
+            end = time.perf_counter()
+            seconds = end - begin
             rows.append({"batch_size": size, "fits_per_second": size / seconds,
+                         "prepare_seconds": solve_begin - begin,
+                         "solve_seconds": solve_end - solve_begin, "finish_seconds": end - solve_end,
+                         "solve_fits_per_second": size / (solve_end - solve_begin),
+                         "max_iterations": int(out["steps"].max()),
                          "loop_fits_per_second": loop_rate,
                          "speedup": size / seconds / loop_rate, "seconds": seconds,
                          "compile_seconds": warm[0].compile_seconds,
@@ -101,11 +112,14 @@ def main(argv=None) -> int:
     rows = batch_benchmark(quick=args.quick)
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{time.strftime('%Y-%m-%d')}")
-    print("| batch | fits/s batch | fits/s loop | speedup | batch s | compile s | ok |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("| batch | fits/s batch | fits/s loop | speedup | batch s (prepare + solve + report) "
+          "| fits/s of the solve alone | compile s | ok |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['batch_size']} | {r['fits_per_second']:.2f} | {r['loop_fits_per_second']:.2f} "
-              f"| {r['speedup']:.1f}x | {r['seconds']:.2f} | {r['compile_seconds']:.1f} "
+        print(f"| {r['batch_size']} | {r['fits_per_second']:.1f} | {r['loop_fits_per_second']:.1f} "
+              f"| {r['speedup']:.1f}x | {r['seconds']:.2f} ({r['prepare_seconds']:.2f} + "
+              f"{r['solve_seconds']:.2f} + {r['finish_seconds']:.2f}) "
+              f"| {r['solve_fits_per_second']:.0f} | {r['compile_seconds']:.1f} "
               f"| {r['successful']}/{r['batch_size']} |")
     sys.stdout.flush()
     return 0
