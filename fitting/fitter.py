@@ -115,7 +115,7 @@ def check_inputs(scenes, targets, masks, weights, solver, max_steps, multistart)
 def _compiled(fn, *args):
     """AOT-compiled `fn(*args)`, cached by the arguments' structure; returns (callable, seconds)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    key = (fn, treedef, tuple((np.shape(x), np.result_type(x)) if eqx.is_array(x) else x
+    key = (fn, treedef, tuple((np.shape(x), str(x.dtype)) if eqx.is_array(x) else x
                               for x in leaves))
     if key not in _COMPILED:
         _COMPILED[key] = eqx.filter_jit(fn).lower(*args).compile()
