@@ -1,7 +1,8 @@
 """Writing a dataset of random scenes with their ground truth (`diffphong synth`).
 
 Layout of OUTDIR (every file written atomically; ``index.json`` and ``index.csv`` last, so an
-index never lists a file that is not complete)::
+index never lists a file that is not complete; the whole dataset is built in a hidden folder
+beside OUTDIR and moved in only when complete, so an interrupted run leaves nothing)::
 
     index.json, index.csv          the list of scenes (below)
     scene_0000/scene.json          the ground truth: rendering it gives target.exr exactly;
@@ -24,6 +25,8 @@ from __future__ import annotations
 import csv
 import io
 import os
+import shutil
+import tempfile
 from typing import Any
 
 import numpy as np
@@ -77,12 +80,6 @@ def write_dataset(outdir: str | os.PathLike, count: int, seed: int,
     """Writes `count` random scenes drawn from `seed` into `outdir` (see the module docstring)
     and returns the index. `free` names the parameters that `start.json` perturbs by a
     relative amount in `perturbation`. A progress bar goes to stderr when `progress`."""
-    import jax
-
-    from diffphong.images import write_image
-    from diffphong.render import render
-    from diffphong.scene import load_scene, save_scene
-
     ranges = SceneRanges() if ranges is None else ranges
     if not (isinstance(count, int) and count >= 1):
         raise DiffphongError(f"--count: {count!r} is not allowed; an integer >= 1 is needed")
@@ -95,7 +92,45 @@ def write_dataset(outdir: str | os.PathLike, count: int, seed: int,
     parent = os.path.dirname(os.path.abspath(outdir))
     if not os.path.isdir(parent):
         raise DiffphongError(f"{outdir}: parent folder {parent} does not exist")
-    os.makedirs(outdir, exist_ok=True)
+    # Everything is written into a hidden folder beside `outdir` and moved into place only
+    # when the whole dataset is there: an interrupted or failed run leaves no partial scene
+    # and leaves an existing dataset in `outdir` as it was.
+    name = os.path.basename(os.path.abspath(outdir))
+    final, outdir = outdir, tempfile.mkdtemp(dir=parent, prefix=f".{name}.", suffix=".partial")
+    try:
+        index = _write_scenes(outdir, count, seed, ranges, width, height, mesh_kind, free,
+                              perturbation, progress)
+        _move_into(outdir, final)
+    finally:
+        shutil.rmtree(outdir, ignore_errors=True)
+    return index
+
+
+def _move_into(work: str, final: str) -> None:
+    """Moves each entry of `work` into `final` (created if needed), replacing entries of the
+    same name; the index goes last, so a dataset's index never points at missing scenes."""
+    if not os.path.isdir(final):
+        os.rename(work, final)
+        return
+    names = sorted(os.listdir(work), key=lambda n: n.startswith("index."))
+    trash = tempfile.mkdtemp(dir=os.path.dirname(os.path.abspath(final)), prefix=".old.")
+    try:
+        for name in names:
+            target = os.path.join(final, name)
+            if os.path.lexists(target):
+                os.rename(target, os.path.join(trash, name))
+            os.rename(os.path.join(work, name), target)
+    finally:
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def _write_scenes(outdir, count, seed, ranges, width, height, mesh_kind, free, perturbation,
+                  progress):
+    import jax
+
+    from diffphong.images import write_image
+    from diffphong.render import render
+    from diffphong.scene import load_scene, save_scene
 
     seeds = np.random.SeedSequence(seed).spawn(count)
     entries = []
