@@ -123,11 +123,14 @@ def _compiled(fn, *args):
 
 
 def _printer(count: float, background: float, history: list, progress) -> Callable:
-    def sink(loss_this, loss_accepted, step):
+    t0 = time.perf_counter()
+
+    def sink(loss_this, loss_accepted, step, theta_accepted):
         rms = math.sqrt(max(2.0 * loss_this + background, 0.0) / count)
         best = math.sqrt(max(2.0 * loss_accepted + background, 0.0) / count)
         history.append({"iteration": len(history) + 1, "residual": rms,
-                        "accepted_residual": best, "step": step})
+                        "accepted_residual": best, "step": step,
+                        "seconds": time.perf_counter() - t0, "theta": theta_accepted})
         if callable(progress):
             progress(len(history), rms, step)
         elif progress:

@@ -49,8 +49,10 @@ class FitResult:
     solver, wall_seconds (the whole fit, compilation included), compile_seconds (its part
         JAX spent tracing and compiling, the rasterizer's included), solve_seconds (the
         compiled solve alone, after compilation; without the final Jacobian and report), identifiability ({singular_values, condition_number, tolerance,
-        unidentifiable: [{parameters, message}]}), history (one dict per solver step, or per
-        start with multistart), message (one line in words).
+        unidentifiable: [{parameters, message}]}), history (one dict per solver step:
+        iteration, residual (RMS at the point evaluated), accepted_residual, step (max
+        |delta theta|), seconds (since the solve began), theta (accepted point); with
+        multistart one dict per start), message (one line in words).
     theta, labels, covariance: the unconstrained solution, one label per free number, and
         the covariance of the free numbers in their own units (NaN rows for flagged ones).
     """

@@ -109,7 +109,8 @@ _SINKS: list = []
 def _emit(loss_this, loss_accepted, y, y_accepted):
     if _SINKS:
         _SINKS[-1](float(loss_this), float(loss_accepted),
-                   float(np.max(np.abs(np.asarray(y) - np.asarray(y_accepted)), initial=0.0)))
+                   float(np.max(np.abs(np.asarray(y) - np.asarray(y_accepted)), initial=0.0)),
+                   np.array(y_accepted))
 
 
 def _no_verbose(**kwargs):
@@ -124,8 +125,9 @@ def _verbose_hook(**kwargs):
 
 @contextlib.contextmanager
 def progress_sink(callback):
-    """While active, verbose solves call `callback(loss_this_step, loss_accepted, step)`
-    (losses are optimistix's 0.5 * sum of squares; step is max |delta theta|)."""
+    """While active, verbose solves call `callback(loss_this_step, loss_accepted, step,
+    theta_accepted)` (losses are optimistix's 0.5 * sum of squares; step is max |delta theta|
+    of the step just evaluated; theta_accepted the current accepted point)."""
     _SINKS.append(callback)
     try:
         yield

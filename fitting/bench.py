@@ -1,0 +1,93 @@
+"""Fitting benchmark: a 256x256 sphere with 11 free numbers (diffuse and specular triples,
+shininess, k, light position), noise-free target, start 30-50% away.
+
+    python -m fitting.bench [--size 256] [--solver lm] [--x64]
+
+prints one JSON object: compile seconds (first fit), the warm fit's solve seconds, the seconds
+until every free number is first within 1e-4 relative error (from the per-step history of the
+warm fit, measured after compilation), iterations and the final relative errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+
+import numpy as np
+
+FREE = "diffuse,specular,shininess,attenuation_k,light_position"
+
+
+def _scene(folder: str, size: int):
+    from data_synth.meshes import icosphere
+    from diffphong.mesh import save_obj
+    from diffphong.scene import scene_from_dict
+
+    save_obj(os.path.join(folder, "sphere.obj"), *icosphere(4))
+    data = {"image": {"width": size, "height": size, "background": [0.05, 0.1, 0.15]},
+            "camera": {"eye": [0.0, 0.3, 3.5], "target": [0.0, 0.0, 0.0], "fov_y_deg": 40.0,
+                       "near": 0.1, "far": 10.0},
+            "ambient_light": 0.2, "attenuation_k": 1.0,
+            "lights": [{"position": [2.0, 2.0, 3.0], "intensity": 4.0}],
+            "objects": [{"mesh": "sphere.obj",
+                         "material": {"ambient": 0.1, "diffuse": [0.7, 0.5, 0.3],
+                                      "specular": [0.4, 0.35, 0.3], "shininess": 20.0}}]}
+    return scene_from_dict(data, os.path.join(folder, "scene.json"))
+
+
+def fit_benchmark(size: int = 256, solver: str = "lm", threshold: float = 1e-4) -> dict:
+    """Runs the benchmark in the current precision (float64 if jax_enable_x64 is on)."""
+    import jax
+
+    import diffphong
+    import fitting
+
+    with tempfile.TemporaryDirectory() as folder:
+        truth = _scene(folder, size)
+        target = np.asarray(diffphong.render(truth))
+        layout = fitting.make_layout(FREE, [truth])
+        x_true = np.asarray(fitting.constrained(layout, fitting.to_theta(layout, truth)), np.float64)
+        factors = np.resize(np.array([1.4, 0.65, 1.35, 0.6, 1.45, 0.7]), x_true.size)
+        start = fitting.apply(layout, fitting.unconstrained(layout, x_true * factors), truth)
+        cold = fitting.fit(start, target, FREE, solver=solver)
+        warm = fitting.fit(start, target, FREE, solver=solver)
+
+    def rel(theta):
+        x = np.asarray(fitting.constrained(layout, np.asarray(theta)), np.float64)
+        return np.abs(x - x_true) / np.abs(x_true)
+
+    reached = next((h for h in warm.history if rel(h["theta"]).max() <= threshold), None)
+    return {
+        "size": size, "faces": truth.num_faces, "free_numbers": layout.size, "solver": solver,
+        "dtype": str(np.asarray(warm.theta).dtype), "device": str(jax.devices()[0].device_kind),
+        "start_max_relative_error": float(rel(fitting.to_theta(layout, start)).max()),
+        "compile_seconds": cold.compile_seconds, "cold_wall_seconds": cold.wall_seconds,
+        "warm_wall_seconds": warm.wall_seconds, "warm_compile_seconds": warm.compile_seconds,
+        "warm_solve_seconds": warm.solve_seconds, "iterations": warm.iterations,
+        "result": warm.result,
+        "seconds_to_threshold": None if reached is None else reached["seconds"],
+        "iterations_to_threshold": None if reached is None else reached["iteration"],
+        "threshold": threshold,
+        "final_max_relative_error": float(rel(warm.theta).max()),
+        "final_relative_errors": dict(zip(layout.labels(), rel(warm.theta).tolist())),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size", type=int, default=256)
+    p.add_argument("--solver", default="lm")
+    p.add_argument("--x64", action="store_true", help="run in float64")
+    args = p.parse_args(argv)
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    print(json.dumps(fit_benchmark(args.size, args.solver), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
