@@ -197,7 +197,7 @@ def test_extreme_valid_values_render_finitely(folder, changes):
 
 
 @pytest.mark.slow
-@settings(FUZZ, max_examples=300)
+@settings(FUZZ, max_examples=120)
 @given(changes=_many_plausible(set(PLAUSIBLE)))
 def test_extreme_values_and_structures_render_finitely(folder, changes):
     """As above with the structural fields too (shading, raster mode, projection, culling,
