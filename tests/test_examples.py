@@ -32,6 +32,7 @@ def test_batch_render(tmp_path):
     assert r["difference_light"] < 1e-4 and r["difference_shade"] < 1e-4
 
 
+@pytest.mark.slow
 def test_recover_material(tmp_path):
     r = run_example("recover_material", tmp_path)
     assert r["max_relative_error"] < 1e-4
