@@ -65,13 +65,31 @@ class Material(eqx.Module):
     shininess: Float[Array, ""]
 
 
+class MeshPath(str):
+    """The file a mesh came from: a string that compares equal to every other MeshPath.
+
+    It is static metadata (used when a scene is saved), never part of a computation, so the
+    same mesh loaded from two files must not make two compiled functions: in a pytree
+    structure all MeshPaths are alike. Compared with a plain string it is an ordinary string.
+    """
+
+    def __eq__(self, other):
+        return isinstance(other, MeshPath) or str.__eq__(self, other)
+
+    def __ne__(self, other):
+        return not self.__eq__(other)
+
+    def __hash__(self):
+        return hash(MeshPath)
+
+
 class Mesh(eqx.Module):
     """Triangle mesh in world space. `normals` is None where the file has none (they are then
     computed from the vertices at render time, so they follow vertex gradients)."""
     vertices: Float[Array, "V 3"]
     normals: Float[Array, "V 3"] | None
     faces: StaticArray = eqx.field(static=True)
-    path: str = eqx.field(static=True, default="")
+    path: MeshPath = eqx.field(static=True, default=MeshPath(""), converter=MeshPath)
 
     @property
     def num_faces(self) -> int:
