@@ -88,3 +88,21 @@ def test_multistart_escapes_a_bad_start(tmp_path, x64):
     assert relative_errors(layout, multi.scene, truth).max() <= 1e-4
     assert multi.residual < single.residual
     assert len(multi.history) == 9
+
+
+@pytest.mark.slow
+def test_soft_mode_camera_eye_is_recovered(tmp_path, x64):
+    """camera.eye in soft mode: the residual rasterizes again at every evaluation."""
+    import equinox as eqx
+    import diffphong
+    import fitting
+    from scenes import icosphere, material, scene_dict, write_scene
+
+    truth = diffphong.load_scene(write_scene(tmp_path, scene_dict(
+        [("s.obj", material())], width=24, height=20, raster={"mode": "soft"}),
+        {"s.obj": icosphere(2)}))
+    target = np.asarray(diffphong.render(truth))
+    start = eqx.tree_at(lambda s: s.camera.eye, truth, truth.camera.eye + np.array([0.05, -0.04, 0.1]))
+    result = fitting.fit(start, target, "camera.eye")
+    assert result.success, result.message
+    np.testing.assert_allclose(result.values["camera.eye"], [0.0, 0.3, 3.5], atol=1e-6)
