@@ -4,6 +4,8 @@ The public API is what this module exports: `fit` (checked, timed, reported) ove
 jit- and vmap-able core `build_problem` / `solve_problem` / `analyse`.
 """
 
+from .batch import fit_batch
+from .distributed import fit_distributed
 from .fitter import check_inputs, fit
 from .objective import Problem, View, build_problem, cost, residuals
 from .params import GROUP_NAMES, Layout, Unit, apply, constrained, make_layout, to_theta, unconstrained
@@ -15,7 +17,7 @@ from .uncertainty import UNIDENTIFIABLE, analyse, residuals_and_jacobian
 __all__ = [
     "FitResult", "GROUP_NAMES", "Layout", "Problem", "SOLVERS", "SolverConfig", "UNIDENTIFIABLE",
     "Unit", "View", "analyse", "apply", "build_problem", "check_inputs", "constrained", "cost",
-    "fit", "linear_init", "make_layout", "make_solver", "multistart_thetas", "residuals",
+    "fit", "fit_batch", "fit_distributed", "linear_init", "make_layout", "make_solver", "multistart_thetas", "residuals",
     "residuals_and_jacobian", "result_name", "solve_problem", "solve_starts", "to_theta",
     "unconstrained",
 ]
