@@ -37,10 +37,13 @@ def tan_half_fov(camera: Camera) -> Array:
 
 def view_to_screen(camera: Camera, view: Float[Array, "... 3"]) -> Float[Array, "... 2"]:
     """View (x, y, depth) to screen space (x_ndc * aspect, y_ndc). Perspective needs depth > 0,
-    which clipping against the near plane guarantees; the division is guarded all the same."""
+    which clipping against the near plane guarantees; the division is guarded all the same
+    (double `where`: a clamp to a tiny depth would overflow the derivative 1 / depth^2)."""
     x, y, depth = view[..., 0], view[..., 1], view[..., 2]
     if camera.projection == "perspective":
-        scale = 1.0 / (jnp.maximum(depth, 1e-30) * tan_half_fov(camera))
+        positive = depth > 0
+        scale = jnp.where(positive, 1.0 / (jnp.where(positive, depth, 1.0) * tan_half_fov(camera)),
+                          0.0)
     else:
         scale = 2.0 / camera.ortho_height
     return jnp.stack([x * scale, y * scale], axis=-1)

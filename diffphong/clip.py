@@ -73,5 +73,34 @@ def clip_faces(view_triangles: Float[Array, "F 3 3"], near: Array, far: Array) -
     valid = count[:, None] >= jnp.arange(3)[None, :] + 3  # (F, 3)
     tris = jnp.swapaxes(tris, 0, 1).reshape(PIECES_PER_FACE * num, 3, 6)
     valid = jnp.swapaxes(valid, 0, 1).reshape(-1)
+    # Pieces that do not exist hold zeros (depth 0): give them a harmless triangle at depth 1,
+    # so that nothing downstream divides by their depth (a NaN there poisons gradients even
+    # where the piece is masked out, e.g. when every face is behind the camera).
+    harmless = jnp.concatenate([jnp.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]),
+                                jnp.eye(3)], axis=-1).astype(tris.dtype)
+    tris = jnp.where(valid[:, None, None], tris, harmless)
     face = jnp.tile(jnp.arange(num, dtype=jnp.int32), PIECES_PER_FACE)
     return Pieces(view=tris[..., :3], bary=tris[..., 3:], valid=valid, face=face)
+
+
+def unclipped_faces(view_triangles: Float[Array, "F 3 3"], near: Array,
+                    far: Array) -> tuple[Pieces, Array]:
+    """Each face as its own piece, for scenes where no face crosses the near or far plane.
+
+    Faces wholly outside [near, far] are invalid; the second output counts the faces that
+    cross a plane (which this shortcut would draw wrongly: the caller must then clip).
+    """
+    num = view_triangles.shape[0]
+    depth = view_triangles[..., 2]
+    lo, hi = jnp.min(depth, -1), jnp.max(depth, -1)
+    inside = (lo >= near) & (hi <= far)
+    outside = (hi < near) | (lo > far)
+    crossing = jnp.sum(~inside & ~outside)
+    # as in clip_faces: an undrawn face gets a harmless triangle at depth 1 (no division by
+    # a depth <= 0 downstream, where a NaN would poison gradients through the masks)
+    harmless = jnp.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]], view_triangles.dtype)
+    view = jnp.where(inside[:, None, None], view_triangles, harmless)
+    bary = jnp.broadcast_to(jnp.eye(3, dtype=view_triangles.dtype), (num, 3, 3))
+    pieces = Pieces(view=view, bary=bary, valid=inside,
+                    face=jnp.arange(num, dtype=jnp.int32))
+    return pieces, crossing

@@ -1,0 +1,240 @@
+"""Numerical stability on hard cases, in float32 and float64: finite images and finite gradients
+(jax.grad of a pixel-weighted loss with respect to the whole Scene: every float leaf), and
+float32 agreeing with float64 where a finite answer exists.
+
+One scene structure holds every hard geometry at once (so that each mode and precision compiles
+once): a sphere, two zero-area faces (a repeated vertex, three collinear vertices), a face seen
+edge-on from the base camera, and a stack of 16 overlapping quads (more than faces_per_pixel) in
+front of the sphere. The cases change only leaf values: shininess 0.5, 1 and 1e4; a light exactly
+on the surface (at a mesh vertex) with k = 0; a light at the eye looking head-on at the sphere;
+the whole scene translated 1e4 units away; the camera 1e4 units away with a narrow field of view;
+the camera inside the sphere; the meshes wholly behind the camera; sigma = gamma = 1e-9 (soft).
+
+Agreement: float32 against float64 run on exactly the float32 inputs (so that what is measured
+is the renderer's rounding, not the rounding of the scene's numbers: at 1e4 units float32 holds
+positions to about 1e-3), for every case, the degenerate limits included (with the blend taken
+relative to its heaviest term, sigma = gamma = 1e-9 and the light on the surface with k = 0 agree
+as well as the rest):
+- images: at most 2% of pixels differ by more than 1e-4 (2e-3 in the 1e4-translated scene,
+  where interpolated surface points keep about 1e-3 of absolute precision; a pixel centre on an
+  edge may pick another face in float32) and none by more than 5e-3 (measured: at most 1.3e-3,
+  in the 1e4-translated scene; elsewhere below 1e-4);
+- gradients: for every leaf, |g32 - g64| <= 0.02 * |g64| + 1e-4 * (largest |g64| of the case),
+  norms over the leaf's elements (measured: at most 1e-2 relative, gamma in the 1e4 cases;
+  elsewhere below 2e-4).
+"""
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong
+from diffphong.raster import Capacities
+from scenes import icosphere, material, scene_dict, write_scene
+
+EYE = np.array([0.0, 0.3, 3.5])
+FAR = 10.0
+# generous static capacities: the cases move everything into a few tiles or out of view, and a
+# traced gradient cannot grow capacities (see render.py); 3 pieces x 132 faces x 12 tiles < 8192
+CAPS = Capacities(pairs=8192, per_tile=512)
+
+
+def _junk_mesh():
+    """Zero-area faces, an edge-on face and 16 overlapping quads: (vertices, faces)."""
+    v, f = [], []
+
+    def add(points, faces):
+        base = len(v)
+        v.extend(points)
+        f.extend([[base + i for i in face] for face in faces])
+
+    add([[-0.9, -0.6, 1.2], [-0.6, -0.6, 1.2]], [[0, 1, 1]])  # repeated vertex
+    add([[0.6, -0.6, 1.2], [0.8, -0.5, 1.2], [1.0, -0.4, 1.2]], [[0, 1, 2]])  # collinear
+    d1 = np.array([0.55, -0.2, -3.5])  # edge-on: the plane through the eye spanned by d1 and y
+    add([EYE + 0.7 * d1, EYE + 0.9 * d1, EYE + 0.8 * d1 + [0.0, 0.3, 0.0]], [[0, 1, 2]])
+    for i in range(16):  # overlapping quads, 0.01 apart in depth, facing the camera
+        z = 1.3 + 0.01 * i
+        add([[-0.3, 0.1, z], [-0.1, 0.1, z], [-0.1, 0.3, z], [-0.3, 0.3, z]], [[0, 1, 2], [0, 2, 3]])
+    return np.asarray(v, float), np.asarray(f)
+
+
+def write_stability_scene(folder):
+    camera = {"eye": EYE.tolist(), "target": [0.0, 0.0, 0.0], "up": [0, 1, 0],
+              "projection": "perspective", "fov_y_deg": 40.0, "near": 0.1, "far": FAR}
+    scene = scene_dict([("sphere.obj", material()), ("junk.obj", material(diffuse=0.6))],
+                       width=32, height=24, camera=camera,
+                       raster={"mode": "soft", "sigma": 1e-4, "gamma": 1e-4, "faces_per_pixel": 8})
+    return write_scene(folder, scene, {"sphere.obj": icosphere(1), "junk.obj": _junk_mesh()})
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    return write_stability_scene(tmp_path_factory.mktemp("stability"))
+
+
+def _set(scene, get, value):
+    return eqx.tree_at(get, scene, jnp.asarray(value, dtype=get(scene).dtype))
+
+
+def _shininess(value):
+    return lambda s: eqx.tree_at(lambda q: (q.objects[0].material.shininess,
+                                            q.objects[1].material.shininess), s,
+                                 (jnp.asarray(value, s.objects[0].material.shininess.dtype),) * 2)
+
+
+def _translated(s):
+    off = np.full(3, 1.0e4)
+    for i in range(len(s.objects)):
+        s = _set(s, lambda q, i=i: q.objects[i].mesh.vertices,
+                 np.asarray(s.objects[i].mesh.vertices, np.float64) + off)
+    s = _set(s, lambda q: q.lights[0].position, np.asarray(s.lights[0].position, np.float64) + off)
+    s = _set(s, lambda q: q.camera.eye, EYE + off)
+    return _set(s, lambda q: q.camera.target, off)
+
+
+def _far_camera(s):
+    s = _set(s, lambda q: q.camera.eye, [0.0, 0.3, 1.0e4])
+    s = _set(s, lambda q: q.camera.near, 1.0e4 - 5.0)
+    s = _set(s, lambda q: q.camera.far, 1.0e4 + 5.0)
+    return _set(s, lambda q: q.camera.fov_y_deg, 2 * np.degrees(np.arctan(1.5 / 1.0e4)))
+
+
+def _light_on_surface(s):
+    vertex = np.asarray(s.objects[0].mesh.vertices[25], np.float64)  # the front pole (0, 0, 1)
+    s = _set(s, lambda q: q.lights[0].position, vertex)
+    return _set(s, lambda q: q.attenuation_k, 0.0)
+
+
+def _light_at_eye(s):
+    s = _set(s, lambda q: q.lights[0].position, EYE)
+    return _set(s, lambda q: q.camera.target, [0.0, 0.3, 0.0])  # head-on at the sphere's front
+
+
+def _inside(s):
+    s = _set(s, lambda q: q.camera.eye, [0.0, 0.0, 0.2])
+    return _set(s, lambda q: q.camera.target, [0.0, 0.0, 5.0])
+
+
+def _behind(s):
+    return _set(s, lambda q: q.camera.target, EYE + [0.0, 0.0, 1.0])  # looking away from all
+
+
+def _tiny_sigma_gamma(s):
+    s = _set(s, lambda q: q.raster.sigma, 1e-9)
+    return _set(s, lambda q: q.raster.gamma, 1e-9)
+
+
+CASES = {
+    "base": lambda s: s,
+    "shininess-0.5": _shininess(0.5),
+    "shininess-1": _shininess(1.0),
+    "shininess-1e4": _shininess(1.0e4),
+    "light-on-surface-k0": _light_on_surface,
+    "light-at-eye-head-on": _light_at_eye,
+    "translated-1e4": _translated,
+    "camera-1e4-away": _far_camera,
+    "camera-inside-mesh": _inside,
+    "mesh-behind-camera": _behind,
+    "sigma-gamma-1e-9": _tiny_sigma_gamma,
+}
+
+
+def _loss(scene, weights):
+    image = diffphong.render(scene, capacities=CAPS)
+    return jnp.sum(weights * image), image
+
+
+_value_and_grad = eqx.filter_jit(jax.value_and_grad(_loss, has_aux=True))
+
+
+def _run(path, mode, inputs=None):
+    """Renders every case: {case: (image, grad leaves, input leaves)} as NumPy.
+
+    Without `inputs`, in float32; with `inputs` (the float32 run's input leaves), in float64 on
+    exactly those values, so that the comparison measures the renderer's rounding, not the
+    rounding of the scene's numbers to float32 (1e-3 at 1e4 units).
+    """
+    import dataclasses
+
+    x64 = inputs is not None
+    previous = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", x64)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the degenerate faces are reported, and kept
+            scene = diffphong.load_scene(path)
+        scene = dataclasses.replace(scene, raster=dataclasses.replace(scene.raster, mode=mode))
+        dtype = jnp.float64 if x64 else jnp.float32
+        # the same weights in both precisions (jax.random draws differently per dtype)
+        weights = jnp.asarray(np.random.default_rng(1).uniform(size=(24, 32, 3)) / (24 * 32 * 3),
+                              dtype)
+        out = {}
+        for name, change in CASES.items():
+            if mode == "hard" and name == "sigma-gamma-1e-9":
+                continue
+            if x64:
+                treedef = jax.tree_util.tree_structure(scene)
+                case = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, jnp.float64)
+                                                              for x in inputs[name]])
+            else:
+                case = change(scene)
+            (_, image), grad = _value_and_grad(case, weights)
+            out[name] = (np.asarray(image, np.float64),
+                         [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(grad)],
+                         [np.asarray(x) for x in jax.tree_util.tree_leaves(case)])
+        return out
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.fixture(scope="module", params=["soft", pytest.param("hard", marks=pytest.mark.slow)])
+def results(request, scene_file):
+    mode = request.param
+    r32 = _run(scene_file, mode)
+    return mode, r32, _run(scene_file, mode, {name: r[2] for name, r in r32.items()})
+
+
+def test_finite(results):
+    mode, r32, r64 = results
+    for precision, res in (("float32", r32), ("float64", r64)):
+        for name, (image, leaves, _) in res.items():
+            assert np.all(np.isfinite(image)), (mode, precision, name, "image")
+            for i, g in enumerate(leaves):
+                assert np.all(np.isfinite(g)), (mode, precision, name, f"gradient leaf {i}")
+
+
+def test_float32_agrees_with_float64(results):
+    mode, r32, r64 = results
+    for name in r64:
+        (im32, g32, _), (im64, g64, _) = r32[name], r64[name]
+        diff = np.abs(im32 - im64).max(-1)
+        # 1e4-translated: interpolated surface points keep ~1e-3 of absolute precision
+        threshold = 2e-3 if name == "translated-1e4" else 1e-4
+        assert np.mean(diff > threshold) <= 0.02, (mode, name, np.sort(diff.ravel())[-20:])
+        assert diff.max() <= 5e-3, (mode, name, diff.max())
+        scale = max(np.linalg.norm(g) for g in g64)
+        for i, (a, b) in enumerate(zip(g32, g64)):
+            err = np.linalg.norm(a - b)
+            assert err <= 0.02 * np.linalg.norm(b) + 1e-4 * scale, (mode, name, i, err,
+                                                                     np.linalg.norm(b))
+
+
+def test_cases_are_what_they_claim(results):
+    """The cases do reach their hard regimes (so that the finite checks above mean something)."""
+    mode, _, r64 = results
+    base = r64["base"][0]
+    background = np.array([0.05, 0.1, 0.15])
+    assert np.mean(np.abs(base - background).max(-1) > 1e-3) > 0.3  # the sphere is in view
+    # behind the camera: nothing is drawn, the image is the background and no vertex matters
+    behind_image = r64["mesh-behind-camera"][0]
+    assert np.allclose(behind_image, background, atol=1e-12)
+    # head-on with shininess 1e4 would be a point; here the highlight at the eye is bright
+    assert r64["light-at-eye-head-on"][0].max() > base.max() * 0.9
+    # 1e4-translated: the same picture as the base scene (translation invariance; the inputs
+    # hold float32-rounded positions, ~1e-3 off at 1e4, so a few edge pixels may differ)
+    shift = np.abs(r64["translated-1e4"][0] - base).max(-1)
+    assert np.mean(shift > 1e-2) <= 0.02 and np.median(shift) < 1e-3
