@@ -161,21 +161,29 @@ def check_image_size(width, height, source: str) -> None:
 
 
 def check_image(image, path: str, *, width: int | None = None, height: int | None = None,
-                what: str = "image") -> np.ndarray:
-    """An image read from `path` as a float32 (H, W, 3) array with only finite pixels, of
-    size width x height where given. Raises `DiffphongError` naming the file otherwise."""
+                what: str = "image", scene: str | None = None) -> np.ndarray:
+    """An image read from `path` as a float32 (H, W, 3) array with only finite pixels within
+    +-MAX_MAGNITUDE, of size width x height where given (the size `scene` renders). Raises
+    `DiffphongError` naming the file otherwise."""
     array = np.asarray(image)
     if array.ndim != 3 or array.shape[2] != 3:
         raise DiffphongError(f"{path}: {what} has shape {array.shape}; (height, width, 3) is "
                              "needed")
     h, w = array.shape[:2]
     if (width is not None and w != width) or (height is not None and h != height):
-        raise DiffphongError(f"{path}: {what} is {w}x{h} pixels; the scene renders "
-                             f"{width}x{height} (width x height), and they must match")
+        raise DiffphongError(f"{path}: {what} is {w}x{h} pixels; the scene "
+                             f"{(scene + ' ') if scene else ''}renders {width}x{height} "
+                             "(width x height), and they must match")
     bad = ~np.isfinite(array).all(axis=2)
     if bad.any():
         row, col = (int(i) for i in np.argwhere(bad)[0])
-        raise DiffphongError(f"{path}: {what} has {int(bad.sum())} pixels with NaN or infinite "
-                             f"values (first at row {row}, column {col}: "
+        raise DiffphongError(f"{path}: {what} has {int(bad.sum())} pixels with non-finite "
+                             f"values, NaN or infinite (first at row {row}, column {col}: "
                              f"{array[row, col].tolist()}); all must be finite")
+    huge = np.abs(array).max(axis=2) > MAX_MAGNITUDE
+    if huge.any():
+        row, col = (int(i) for i in np.argwhere(huge)[0])
+        raise DiffphongError(f"{path}: {what} has {int(huge.sum())} pixels beyond "
+                             f"+-{MAX_MAGNITUDE:g} (first at row {row}, column {col}: "
+                             f"{array[row, col].tolist()}); values must lie within it")
     return np.ascontiguousarray(array, dtype=np.float32)

@@ -85,6 +85,7 @@ def _write_targets(root: Path, good: dict) -> None:
     out.write_image(nan)
     out.close()
     (root / "corrupt.exr").write_bytes(b"\x76\x2f\x31\x01" + b"\x00garbage" * 50)
+    write_image(root / "huge.exr", np.full((h, w, 3), 1e30, np.float32))  # squares overflow
 
 
 # -------------------------------------------------------------------------------- table
@@ -224,7 +225,9 @@ FIT_CASES = {
     "target-missing": (["{root}/nothere.exr", "--free", "diffuse"], ["nothere.exr"]),
     "target-corrupt": (["{root}/corrupt.exr", "--free", "diffuse"], ["corrupt.exr"]),
     "target-wrong-size": (["{root}/small.exr", "--free", "diffuse"], ["small.exr", "8x6", "16x12"]),
-    "target-not-finite": (["{root}/nan.exr", "--free", "diffuse"], ["nan.exr", "finite"]),
+    "target-not-finite": (["{root}/nan.exr", "--free", "diffuse"], ["nan.exr", "2 pixels",
+                                                                     "NaN or infinite"]),
+    "target-huge": (["{root}/huge.exr", "--free", "diffuse"], ["huge.exr", "1e+15"]),
     "target-format-unknown": (["{root}/good.json", "--free", "diffuse"], ["good.json"]),
     "free-unknown-name": (["{root}/target.exr", "--free", "diffuse,colour"],
                           ["free", "'colour'", "diffuse", "shininess"]),
@@ -343,11 +346,37 @@ def test_unknown_key_warns_in_one_line(world, tmp_path):
     assert (tmp_path / "ok.png").exists()
 
 
+@pytest.mark.skipif(not HAVE_FIT, reason="the fit command is not in this build")
+def test_fit_from_an_absurd_start_reports_instead_of_answering(world, tmp_path):
+    """Diffuse 1e5, shininess 1e4, the light a million units away: the fit cannot recover
+    the truth; it must end with a result code other than success, a warning line with the
+    message, and only finite numbers in what it writes (strict JSON, and a loadable scene)."""
+    from diffphong import load_scene
+
+    root, good = world
+    start = json.loads(json.dumps(good))
+    start["objects"][0]["mesh"] = str(root / "sphere.obj")
+    start["objects"][0]["material"].update(diffuse=[1e5, 1e-9, 1e5], shininess=1e4)
+    start["lights"][0]["position"] = [1e6, -1e6, 1e6]
+    (tmp_path / "start.json").write_text(json.dumps(start))
+    out = tmp_path / "fitted.json"
+    code, stderr = run_in_process(["fit", str(tmp_path / "start.json"), str(root / "target.exr"),
+                                   "--free", "diffuse,shininess,light_position",
+                                   "--max-steps", "20", "--quiet", "-o", str(out)])
+    assert code == 0, stderr
+    fitted = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    result = fitted["fit"]["result"]
+    assert result != "successful" and isinstance(result, str)
+    message = fitted["fit"]["message"]
+    assert message and f"warning: {result}: {message}" in stderr.splitlines(), stderr
+    scene = load_scene(out)  # validates every value: finite, in range
+    assert np.isfinite(np.asarray(scene.objects[0].material.diffuse)).all()
+
+
 # ------------------------------------------------------------------ real subprocesses
 
-SUBPROCESS_RENDER = ["malformed-json", "mesh-nan", "up-parallel", "output-folder-missing",
-                     "option-unknown"]
-SUBPROCESS_FIT = ["target-wrong-size", "free-unknown-name"]
+SUBPROCESS_RENDER = ["mesh-nan", "option-unknown"]
+SUBPROCESS_FIT = ["target-wrong-size"]
 
 
 def test_real_subprocesses(world):

@@ -198,8 +198,8 @@ def test_check_image():
     bad = good.copy()
     bad[2, 3, 1] = np.nan
     bad[4, 0, 0] = -np.inf
-    with pytest.raises(DiffphongError, match=r"t.exr: image has 2 pixels with NaN or infinite "
-                                             r"values \(first at row 2, column 3"):
+    with pytest.raises(DiffphongError, match=r"t.exr: image has 2 pixels with non-finite "
+                                             r"values, NaN or infinite \(first at row 2, column 3"):
         check_image(bad, "t.exr")
     with pytest.raises(DiffphongError, match=r"shape \(6, 8\)"):
         check_image(good[:, :, 0], "t.exr")

@@ -93,6 +93,7 @@ def run(args) -> int:
     from ..images import read_image, write_image
     from ..render import render
     from ..scene import load_scene, save_scene
+    from ..validate import check_image
 
     preview = args.preview or os.path.splitext(args.output)[0] + ".png"
     if os.path.splitext(preview)[1].lower() != ".png":
@@ -113,14 +114,9 @@ def run(args) -> int:
         if scene_path not in loaded:
             loaded[scene_path] = load_scene(scene_path)
         scene = loaded[scene_path]
-        target = read_image(target_path)
-        if target.shape[:2] != (scene.height, scene.width):
-            raise DiffphongError(f"{target_path}: image is {target.shape[1]}x{target.shape[0]}, "
-                                 f"the scene {scene_path} renders {scene.width}x{scene.height}")
-        if not np.all(np.isfinite(target)):
-            bad = np.argwhere(~np.isfinite(target))[0]
-            raise DiffphongError(f"{target_path}: non-finite pixel values (the first at row "
-                                 f"{bad[0]}, column {bad[1]})")
+        # size, finite pixels, magnitudes that float32 residuals can square
+        target = check_image(read_image(target_path), target_path, width=scene.width,
+                             height=scene.height, what="target image", scene=scene_path)
         scenes.append(scene)
         targets.append(target)
     masks = None
@@ -147,7 +143,8 @@ def run(args) -> int:
                          key=jax.random.PRNGKey(args.seed),
                          progress=None if args.quiet else progress)
     if result.result == "nonfinite":
-        raise DiffphongError(f"the fit did not converge ({result.message}); nothing written")
+        raise DiffphongError(f"{args.scene}: fitting {args.free} to {args.target} did not "
+                             f"converge ({result.message}); nothing written")
     fitted = result.scene if isinstance(result.scene, list) else [result.scene]
     images = [np.asarray(render(s)) for s in fitted]
     report = result.report()
