@@ -3,7 +3,7 @@ batch system or `kill` sends it): the run exits with 130 and one `error: interru
 writes no partial output, leaves every existing file byte for byte as it was and leaves no
 temporary file behind.
 
-All four runs go at once (each is a fresh `python -m diffphong` process) and each is signalled
+The runs go at once (each is a fresh `python -m diffphong` process) and each is signalled
 as soon as it has shown that it is mid-way: a solver iteration printed, a dataset scene written.
 """
 
@@ -102,8 +102,9 @@ def _run_and_interrupt(argv, folder: Path, midway, signum) -> tuple[int, list[st
     return code, [l.rstrip("\n") for l in lines], time.monotonic() - sent
 
 
-CASES = [("fit", signal.SIGINT), ("fit", signal.SIGTERM), ("synth", signal.SIGINT),
-         ("synth", signal.SIGTERM)]
+# each command with one signal (two concurrent runs keep this 2-core machine responsive); both
+# signals on both kinds of output are covered in-process below
+CASES = [("fit", signal.SIGINT), ("synth", signal.SIGTERM)]
 
 
 @pytest.mark.slow
