@@ -51,6 +51,8 @@ def load_mesh(path: str | os.PathLike) -> MeshData:
     normals. Warns (once per file) about degenerate, zero-area faces, which are kept.
     """
     name = os.fspath(path)
+    if os.path.isdir(name):
+        raise DiffphongError(f"{name}: is a folder; a mesh file (OBJ, PLY) is needed")
     if not os.path.isfile(name):
         raise DiffphongError(f"{name}: mesh file does not exist")
     if os.path.splitext(name)[1].lower() == ".obj":

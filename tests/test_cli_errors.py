@@ -137,7 +137,7 @@ RENDER_CASES = {
     "scene-is-folder": ("file:out", [], ["out", "folder"]),
     "mesh-missing": (_mesh("nothere.obj"), [], ["objects[0].mesh", "nothere.obj", "does not exist"]),
     "mesh-corrupt": (_mesh("corrupt.ply"), [], ["objects[0].mesh", "corrupt.ply", "cannot read"]),
-    "mesh-is-folder": (_mesh("folder.obj"), [], ["objects[0].mesh", "folder.obj"]),
+    "mesh-is-folder": (_mesh("folder.obj"), [], ["objects[0].mesh", "folder.obj", "is a folder"]),
     "mesh-empty": (_mesh("empty.obj"), [], ["objects[0].mesh", "empty.obj", "no faces"]),
     "mesh-no-faces": (_mesh("nofaces.obj"), [], ["objects[0].mesh", "nofaces.obj", "no faces"]),
     "mesh-nan": (_mesh("nan.obj"), [], ["objects[0].mesh", "nan.obj", "NaN", "finite"]),
