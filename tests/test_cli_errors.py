@@ -375,7 +375,7 @@ def test_fit_from_an_absurd_start_reports_instead_of_answering(world, tmp_path):
 
 # ------------------------------------------------------------------ real subprocesses
 
-SUBPROCESS_RENDER = ["mesh-nan", "option-unknown"]
+SUBPROCESS_RENDER = ["mesh-nan"]  # argparse errors: in-process above
 SUBPROCESS_FIT = ["target-wrong-size"]
 
 
