@@ -191,7 +191,9 @@ def _max_capacities(scene) -> Capacities:
     pieces = 2 * scene.num_faces
     tiles = math.ceil(WIDTH / TILE) * math.ceil(HEIGHT / TILE)
     pow2 = lambda n: 1 << max(0, (n - 1).bit_length())  # noqa: E731
-    return Capacities(pairs=pow2(pieces * tiles), per_tile=pow2(pieces), clip=True)
+    caps = Capacities(pairs=pow2(pieces * tiles), per_tile=pow2(pieces))
+    # clip: faces may cross the near or far plane in any scene (a field of newer renderers)
+    return caps._replace(clip=True) if "clip" in Capacities._fields else caps
 
 
 @eqx.filter_jit
