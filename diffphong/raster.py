@@ -27,7 +27,10 @@ from jaxtyping import Array, Bool, Float, Int
 from .camera import pixel_centres_screen, screen_to_pixel
 from .numerics import safe_divide
 
-TILE = 8
+#: default tile side (pixels) of the binning stage
+TILE = 4
+#: pixels whose candidate tests run together in one step of the selection loop
+CHUNK_PIXELS = 4096
 #: coverage below which a face takes no part in soft blending (SCENE_FORMAT.md)
 COVERAGE_MIN = 1e-4
 COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
@@ -36,18 +39,25 @@ MIN_AREA = 1e-14
 
 
 class Capacities(NamedTuple):
-    """Static capacities of the binning stage (rounded to powers of two to limit recompiles)."""
+    """Static capacities of the binning stage (rounded to powers of two to limit recompiles),
+    the tile side, and whether any face may cross the near or far plane (if none does, each
+    face is one piece and clipping is skipped; a crossing face is reported as an overflow)."""
     pairs: int
     per_tile: int
+    tile: int = TILE
+    clip: bool = True
 
 
 class RasterStats(NamedTuple):
-    """What the selection pass needed; compare with the Capacities it ran with."""
+    """What the selection pass needed; compare with the Capacities it ran with. `crossing`
+    counts faces that cross the near or far plane (they need `Capacities.clip`)."""
     pairs_needed: Array
     per_tile_needed: Array
+    crossing: Array | int = 0
 
     def overflow(self, caps: Capacities) -> Array:
-        return (self.pairs_needed > caps.pairs) | (self.per_tile_needed > caps.per_tile)
+        over = (self.pairs_needed > caps.pairs) | (self.per_tile_needed > caps.per_tile)
+        return over if caps.clip else over | (self.crossing > 0)
 
 
 class Fragments(eqx.Module):
@@ -118,9 +128,13 @@ def _clip_bary(bary: Array) -> Array:
 # ----------------------------------------------------------------------------- selection
 
 
-def _bin_pairs(screen, ok, width, height, margin, caps):
-    """(tile, piece) pairs sorted by tile then nearest depth; candidates per tile."""
-    ntx, nty = -(-width // TILE), -(-height // TILE)
+def _tile_counts(width: int, height: int, tile: int) -> tuple[int, int]:
+    return -(-width // tile), -(-height // tile)
+
+
+def _bin_pairs(screen, ok, width, height, margin, caps, tile):
+    """(tile, piece) pairs, one per tile that a drawable piece's widened screen box touches."""
+    ntx, nty = _tile_counts(width, height, tile)
     num_tiles = ntx * nty
     pix = screen_to_pixel(screen, width, height)  # (P, 3, 2): column, row
     margin_px = margin * height / 2.0
@@ -131,89 +145,193 @@ def _bin_pairs(screen, ok, width, height, margin, caps):
     c1 = jnp.minimum(jnp.floor(hi[:, 0]), width - 1).astype(jnp.int32)
     r1 = jnp.minimum(jnp.floor(hi[:, 1]), height - 1).astype(jnp.int32)
     drawn = ok & (c0 <= c1) & (r0 <= r1)
-    tx0, tx1, ty0, ty1 = c0 // TILE, c1 // TILE, r0 // TILE, r1 // TILE
+    tx0, tx1, ty0, ty1 = c0 // tile, c1 // tile, r0 // tile, r1 // tile
     span = jnp.maximum(tx1 - tx0 + 1, 1)
     count = jnp.where(drawn, span * (ty1 - ty0 + 1), 0)
     ends = jnp.cumsum(count)
     total = ends[-1]
 
     q = jnp.arange(caps.pairs, dtype=jnp.int32)
-    p = jnp.minimum(jnp.searchsorted(ends, q, side="right"), screen.shape[0] - 1)
+    p = jnp.minimum(jnp.searchsorted(ends, q, side="right"), screen.shape[0] - 1).astype(jnp.int32)
     local = q - (ends[p] - count[p])
-    tile = (ty0[p] + local // span[p]) * ntx + tx0[p] + local % span[p]
-    used = q < total
-    tile = jnp.where(used, tile, num_tiles)  # unused slots sort after every tile
-    return tile, p, used, total, num_tiles
+    tile_id = (ty0[p] + local // span[p]) * ntx + tx0[p] + local % span[p]
+    tile_id = jnp.where(q < total, tile_id, num_tiles)  # unused slots sort after every tile
+    return tile_id.astype(jnp.int32), p, total, num_tiles
+
+
+def _sort_pairs(major: Array, minor: Array, major_max: int, minor_max: int):
+    """Sorts by (major, minor). XLA's CPU sort of one int32 operand is several times faster
+    than a sort with a payload, so both go into one key when their bits fit."""
+    minor_bits = max(1, int(minor_max).bit_length())
+    if int(major_max).bit_length() + minor_bits <= 31:
+        key = jnp.sort((major << minor_bits) | minor)
+        return key >> minor_bits, key & ((1 << minor_bits) - 1)
+    return jax.lax.sort((major, minor), num_keys=2)
+
+
+def _piece_rows(screen: Array, depth: Array, soft: bool, perspective: bool) -> Array:
+    """Per piece, what the pixel test needs (screen space, no gradient): barycentrics as three
+    affine functions of the pixel, the per-corner depth key, and for soft mode the corners
+    and inverse squared edge lengths (for the distance to the boundary)."""
+    a, b, c = screen[:, 0], screen[:, 1], screen[:, 2]
+    area = triangle_area2(screen)
+    area = jnp.where(jnp.abs(area) > 0, area, 1.0)
+    cols = []
+    for u, v in ((b, c), (c, a), (a, b)):  # weight of the corner opposite edge (u, v)
+        e = v - u
+        cols += [-e[:, 1] / area, e[:, 0] / area, (e[:, 1] * u[:, 0] - e[:, 0] * u[:, 1]) / area]
+    zkey = 1.0 / jnp.maximum(depth, 1e-30) if perspective else depth
+    cols += [zkey[:, 0], zkey[:, 1], zkey[:, 2]]
+    if soft:
+        for u, v in ((a, b), (b, c), (c, a)):
+            e = v - u
+            len2 = jnp.sum(e * e, -1)
+            cols += [u[:, 0], u[:, 1], e[:, 0], e[:, 1],
+                     jnp.where(len2 > 0, 1.0 / jnp.where(len2 > 0, len2, 1.0), 0.0)]
+    return jnp.stack(cols, -1)
+
+
+def _pixel_keys(r: Array, px: Array, py: Array, valid: Array, soft: bool, perspective: bool,
+                thr2: Array) -> Array:
+    """Depth keys (smaller = nearer; inf where not drawn) of pieces r (N, R) at pixels (N, TT)."""
+    col = lambda i: r[:, i, None]
+    w = [col(3 * i) * px + col(3 * i + 1) * py + col(3 * i + 2) for i in range(3)]
+    inside = (w[0] >= 0) & (w[1] >= 0) & (w[2] >= 0)
+    if soft:
+        d2 = None
+        for i in range(3):
+            ux, uy, ex, ey, inv = (col(12 + 5 * i + j) for j in range(5))
+            dx, dy = px - ux, py - uy
+            t = jnp.clip((dx * ex + dy * ey) * inv, 0.0, 1.0)
+            qx, qy = dx - t * ex, dy - t * ey
+            e2 = qx * qx + qy * qy
+            d2 = e2 if d2 is None else jnp.minimum(d2, e2)
+        keep = inside | (d2 < thr2)
+        w = [jnp.maximum(x, 0.0) for x in w]
+        s = w[0] + w[1] + w[2]
+        inv_s = 1.0 / jnp.where(s > 0, s, 1.0)
+        w = [x * inv_s for x in w]
+    else:
+        keep = inside
+    z = w[0] * col(9) + w[1] * col(10) + w[2] * col(11)
+    if perspective:
+        z = -z  # the largest sum of w / depth is the nearest point
+    return jnp.where(keep & valid[:, None], z, jnp.inf)
+
+
+def _packed_keys(z: Array, slot: Array, slot_bits: int) -> Array:
+    """Depth keys z >= 0 as int32 that sort like the floats, with the candidate's slot in
+    the low `slot_bits` bits: one integer carries both the order and the identity, so that
+    keeping the k nearest is a chain of integer min/max (which vectorizes), and no two
+    candidates tie. Keys closer than 2**(slot_bits - 23) relative (float32; 2**(slot_bits - 52)
+    for float64) are ordered by slot. int32 for float32, int64 for float64 (under x64)."""
+    key_dtype = jnp.int32 if z.dtype == jnp.float32 else jnp.int64
+    bits = jax.lax.bitcast_convert_type(z, key_dtype)  # non-negative floats sort as integers
+    mask = (1 << slot_bits) - 1
+    return jnp.where(z < jnp.inf, (bits & ~mask) | slot.astype(key_dtype),
+                     jnp.iinfo(key_dtype).max)
+
+
+def _insert(buf: tuple, key: Array) -> tuple:
+    """Inserts `key` into the per-pixel lists (k separate (N, TT) arrays, ascending)."""
+    out = []
+    for b in buf:
+        out.append(jnp.minimum(b, key))
+        key = jnp.maximum(b, key)
+    return tuple(out)
 
 
 def _select(screen, depth, ok, width, height, margin, thr2, k, soft, perspective, caps):
-    """Selection pass: piece ids (H, W, K), validity, and the capacities it needed."""
-    ntx, nty = -(-width // TILE), -(-height // TILE)
-    tile, p, used, total, num_tiles = _bin_pairs(screen, ok, width, height, margin, caps)
-    zkey = jnp.where(used, jnp.min(depth, axis=1)[p], jnp.inf)
-    tile, _, p = jax.lax.sort((tile, zkey, p), num_keys=2)
-    tiles = jnp.arange(num_tiles, dtype=jnp.int32)
-    start = jnp.searchsorted(tile, tiles, side="left")
-    per_tile = jnp.searchsorted(tile, tiles, side="right") - start
-    slot = jnp.arange(caps.per_tile)
-    cand = p[jnp.minimum(start[:, None] + slot[None, :], caps.pairs - 1)]  # (T, C)
-    cand_ok = slot[None, :] < per_tile[:, None]
+    """Selection pass: piece ids (H, W, K), validity, and the capacities it needed.
 
-    aspect = width / height  # the padded grid of whole tiles uses the real image's mapping
-    xs = (2.0 * (jnp.arange(ntx * TILE, dtype=screen.dtype) + 0.5) / width - 1.0) * aspect
-    ys = 1.0 - 2.0 * (jnp.arange(nty * TILE, dtype=screen.dtype) + 0.5) / height
-    gy, gx = jnp.meshgrid(ys, xs, indexing="ij")
-    grid = jnp.stack([gx, gy], -1).reshape(nty, TILE, ntx, TILE, 2)
-    grid = grid.transpose(0, 2, 1, 3, 4).reshape(num_tiles, TILE * TILE, 2)
+    Pairs are grouped by tile; tiles are processed in chunks of about CHUNK_PIXELS pixels,
+    the busiest first, and each chunk loops over its candidates only as far as its busiest
+    tile needs, so the work follows the real candidate counts, not the capacity, and empty
+    tiles cost nothing. Every pixel keeps its k nearest candidates, sorted, as it goes.
+    """
+    tile = caps.tile
+    ntx, nty = _tile_counts(width, height, tile)
+    num_pieces = screen.shape[0]
+    tile_id, p, total, num_tiles = _bin_pairs(screen, ok, width, height, margin, caps, tile)
+    tile_id, p = _sort_pairs(tile_id, p, num_tiles, num_pieces - 1)
+    tiles = jnp.arange(num_tiles + 1, dtype=jnp.int32)
+    start = jnp.searchsorted(tile_id, tiles, side="left").astype(jnp.int32)
+    needed = jnp.searchsorted(tile_id, tiles, side="right").astype(jnp.int32) - start
+    needed = needed.at[num_tiles].set(0)  # the padding tile
+    count = jnp.minimum(needed, caps.per_tile)
+    slot = jnp.arange(caps.per_tile, dtype=jnp.int32)
+    cand = p[jnp.minimum(start[:, None] + slot[None, :], caps.pairs - 1)]  # (T + 1, C)
+    rows = _piece_rows(screen, depth, soft, perspective)
 
-    def one_tile(args):
-        cand, cand_ok, pts = args  # (C,), (C,), (TT, 2)
-        tri = screen[cand][None]  # (1, C, 3, 2)
-        z = depth[cand][None]
-        area = triangle_area2(tri)
-        area = jnp.where(jnp.abs(area) > 0, area, 1.0)
-        pt = pts[:, None, :]
-        bary = _barycentric(tri, pt, area)  # (TT, C, 3)
-        inside = jnp.all(bary >= 0, -1)
-        if soft:
-            d2 = _boundary_dist2(tri, pt)
-            keep = cand_ok[None] & (inside | (d2 < thr2))
-            bary = _clip_bary(bary)
-        else:
-            keep = cand_ok[None] & inside
-        _, zp = _correct(bary, z, perspective)
-        zp = jnp.where(keep, zp, jnp.inf)
-        if k == 1:
-            best = jnp.argmin(zp, axis=-1)[:, None]
-            found = jnp.take_along_axis(zp, best, -1) < jnp.inf
-        else:
-            neg, best = jax.lax.top_k(-zp, k)
-            found = neg > -jnp.inf
-        return cand[best], found
+    tt = tile * tile
+    chunk = max(1, min(num_tiles, CHUNK_PIXELS // tt))
+    num_chunks = -(-num_tiles // chunk)
+    busiest, order = _sort_pairs(caps.per_tile - count[:num_tiles], tiles[:num_tiles],
+                                 caps.per_tile, num_tiles)
+    pad = num_chunks * chunk - num_tiles
+    order = jnp.concatenate([order, jnp.full((pad,), num_tiles, jnp.int32)])
+    chunk_max = jnp.concatenate([caps.per_tile - busiest, jnp.zeros((pad,), jnp.int32)])[::chunk]
 
-    batch = max(1, min(num_tiles, (1 << 21) // (TILE * TILE * caps.per_tile)))
-    ids, found = jax.lax.map(one_tile, (cand, cand_ok, grid), batch_size=batch)
-    ids = _untile(ids, nty, ntx, k)[:height, :width]
-    found = _untile(found, nty, ntx, k)[:height, :width]
-    return ids, found, RasterStats(total, jnp.max(per_tile))
+    aspect = width / height
+    lx = (jnp.arange(tt, dtype=jnp.int32) % tile)[None]
+    ly = (jnp.arange(tt, dtype=jnp.int32) // tile)[None]
+    dtype = screen.dtype
+    slot_bits = max(1, int(caps.per_tile - 1).bit_length())
+    key_dtype = jnp.int32 if dtype == jnp.float32 else jnp.int64  # float64 under x64
+    none = jnp.iinfo(key_dtype).max
+    # Keys are packed relative to the nearest corner key of each tile's candidates, so that
+    # their precision follows the tile's depth range, not the distance to the camera.
+    corner_keys = -rows[:, 9:12] if perspective else rows[:, 9:12]
+    piece_min = jnp.min(corner_keys, axis=1)
+    tile_base = jnp.min(jnp.where(slot[None, :] < count[:, None], piece_min[cand], jnp.inf), 1)
+    tile_base = jnp.where(tile_base < jnp.inf, tile_base, 0.0)
+
+    def one_chunk(c, out):
+        ids = jax.lax.dynamic_slice(order, (c * chunk,), (chunk,))
+        cnt, cands, base = count[ids], cand[ids], tile_base[ids][:, None]
+        column = (ids % ntx)[:, None] * tile + lx
+        row = (ids // ntx)[:, None] * tile + ly
+        px = (2.0 * (column.astype(dtype) + 0.5) / width - 1.0) * aspect
+        py = 1.0 - 2.0 * (row.astype(dtype) + 0.5) / height
+
+        def one_candidate(j, buf):
+            z = _pixel_keys(rows[cands[:, j]], px, py, j < cnt, soft, perspective, thr2)
+            return _insert(buf, _packed_keys(jnp.maximum(z - base, 0.0), j, slot_bits))
+
+        init = (jnp.full((chunk, tt), none, key_dtype),) * k
+        buf = jax.lax.fori_loop(0, chunk_max[c], one_candidate, init)
+        return out.at[c].set(jnp.stack(buf, -1))
+
+    out = jnp.full((num_chunks, chunk, tt, k), none, key_dtype)
+    _, out = jax.lax.while_loop(
+        lambda s: (s[0] < num_chunks) & (chunk_max[jnp.minimum(s[0], num_chunks - 1)] > 0),
+        lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), out))
+    keys = jnp.full((num_tiles + 1, tt, k), none, key_dtype).at[order].set(
+        out.reshape(-1, tt, k))[:num_tiles]
+    found = keys != none
+    slots = (keys & ((1 << slot_bits) - 1)).astype(jnp.int32)
+    ids = cand[jnp.arange(num_tiles)[:, None, None], jnp.where(found, slots, 0)]
+    ids = _untile(ids, nty, ntx, tile, k)[:height, :width]
+    found = _untile(found, nty, ntx, tile, k)[:height, :width]
+    return ids, found, RasterStats(total, jnp.max(needed))
 
 
-def _untile(x: Array, nty: int, ntx: int, k: int) -> Array:
-    x = x.reshape(nty, ntx, TILE, TILE, k).transpose(0, 2, 1, 3, 4)
-    return x.reshape(nty * TILE, ntx * TILE, k)
+def _untile(x: Array, nty: int, ntx: int, tile: int, k: int) -> Array:
+    x = x.reshape(nty, ntx, tile, tile, k).transpose(0, 2, 1, 3, 4)
+    return x.reshape(nty * tile, ntx * tile, k)
 
 
 # ----------------------------------------------------------------------------- fragments
 
 
 def rasterize_pieces(screen: Float[Array, "P 3 2"], depth: Float[Array, "P 3"],
-                     bary: Float[Array, "P 3 3"], face: Int[Array, " P"], ok: Bool[Array, " P"],
+                     bary: Float[Array, "P 3 3"] | None, face: Int[Array, " P"], ok: Bool[Array, " P"],
                      *, width: int, height: int, k: int, soft: bool, perspective: bool,
                      sigma: Array, caps: Capacities) -> tuple[Fragments, RasterStats]:
     """Fragments of drawable pieces (screen space, view depth, original-face barycentrics).
 
     `ok` marks pieces that may be drawn (exist, not culled, not degenerate). In hard mode
-    k = 1 and `sigma` is unused.
+    k = 1 and `sigma` is unused. `bary` None: every piece is its whole face (no clipping).
     """
     thr2 = sigma * COVERAGE_LOGIT if soft else jnp.zeros((), screen.dtype)
     margin = jnp.sqrt(thr2) if soft else jnp.zeros((), screen.dtype)
@@ -222,36 +340,65 @@ def rasterize_pieces(screen: Float[Array, "P 3 2"], depth: Float[Array, "P 3"],
                                 jax.lax.stop_gradient(thr2), k, soft, perspective, caps)
     ids = jnp.where(found, ids, 0)
     xs, ys = pixel_centres_screen(width, height, screen.dtype)
-    gy, gx = jnp.meshgrid(ys, xs, indexing="ij")
-    pts = jnp.stack([gx, gy], -1)[:, :, None, :]  # (H, W, 1, 2)
-    tri = screen[ids]  # (H, W, K, 3, 2)
-    area = triangle_area2(tri)
+    px, py = xs[None, :, None], ys[:, None, None]
+    # One gather of packed rows (one scatter-add in the backward pass), then every quantity
+    # as its own (H, W, K) array: XLA's CPU backend vectorizes those, not a minor axis of 3.
+    num = screen.shape[0]
+    parts = [screen.reshape(num, 6), depth] + ([] if bary is None else [bary.reshape(num, 9)])
+    packed = jnp.concatenate(parts, -1)[ids]
+    c = [packed[..., i] for i in range(packed.shape[-1])]
+    corners = [(c[0], c[1]), (c[2], c[3]), (c[4], c[5])]
+    (ax, ay), (bx, by), (cx, cy) = corners
+    area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
     area = jnp.where(found & (jnp.abs(area) > 0), area, 1.0)
-    b = _barycentric(tri, pts, area)
+    w = [((vx - ux) * (py - uy) - (vy - uy) * (px - ux)) / area
+         for (ux, uy), (vx, vy) in ((corners[1], corners[2]), (corners[2], corners[0]),
+                                    (corners[0], corners[1]))]
     if soft:
-        inside = jnp.all(b >= 0, -1)
-        d2 = _boundary_dist2(tri, pts)
+        inside = (w[0] >= 0) & (w[1] >= 0) & (w[2] >= 0)
+        d2 = None
+        for i in range(3):
+            (ux, uy), (vx, vy) = corners[i], corners[(i + 1) % 3]
+            ex, ey = vx - ux, vy - uy
+            t = jnp.clip(safe_divide((px - ux) * ex + (py - uy) * ey, ex * ex + ey * ey), 0.0, 1.0)
+            e2 = (px - ux - t * ex) ** 2 + (py - uy - t * ey) ** 2
+            d2 = e2 if d2 is None else jnp.minimum(d2, e2)
         dist2 = jnp.where(inside, d2, -d2)
-        b = _clip_bary(b)
+        w = [jnp.maximum(x, 0.0) for x in w]
+        s = w[0] + w[1] + w[2]
+        s = jnp.where(s > 0, s, 1.0)
+        w = [x / s for x in w]
     else:
         dist2 = jnp.zeros(ids.shape, screen.dtype)
-    b, z = _correct(b, depth[ids], perspective)
-    orig = jnp.einsum("hwki,hwkij->hwkj", b, bary[ids])
+    if perspective:
+        w = [x / zc for x, zc in zip(w, c[6:9])]
+        s = w[0] + w[1] + w[2]
+        s = jnp.where(s > 0, s, 1.0)
+        w = [x / s for x in w]
+        z = 1.0 / s
+    else:
+        z = w[0] * c[6] + w[1] * c[7] + w[2] * c[8]
+    if bary is None:  # each piece is its whole face
+        orig = jnp.stack(w, -1)
+    else:
+        orig = jnp.stack([w[0] * c[9 + j] + w[1] * c[12 + j] + w[2] * c[15 + j]
+                          for j in range(3)], -1)
     frags = Fragments(face=jnp.where(found, face[ids], 0), bary=orig, depth=z, dist2=dist2,
                       valid=found)
     return frags, stats
 
 
-def default_capacities(num_pieces: int, k: int) -> Capacities:
+def default_capacities(num_pieces: int, k: int, clip: bool = True) -> Capacities:
     """A first guess; the renderer retries with what the selection pass reports it needed."""
-    return Capacities(pairs=_pow2(max(4096, num_pieces)), per_tile=_pow2(max(32, k)))
+    return Capacities(pairs=_pow2(max(4096, num_pieces)), per_tile=_pow2(max(32, k)), clip=clip)
 
 
 def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
     """Capacities that fit `stats` with some headroom, never smaller than `caps`."""
     pairs = max(caps.pairs, _pow2(int(int(stats.pairs_needed) * 1.25) + 1))
     per_tile = max(caps.per_tile, _pow2(int(int(stats.per_tile_needed) * 1.25) + 1), _pow2(k))
-    return Capacities(pairs=pairs, per_tile=per_tile)
+    clip = caps.clip or bool(int(stats.crossing) > 0)
+    return Capacities(pairs=pairs, per_tile=per_tile, tile=caps.tile, clip=clip)
 
 
 def _pow2(n: int) -> int:

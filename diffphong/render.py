@@ -14,11 +14,12 @@ from collections import Counter
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .blend import blend_hard, blend_soft
 from .camera import view_to_screen, world_to_view
-from .clip import clip_faces
+from .clip import clip_faces, unclipped_faces
 from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
                      default_capacities, rasterize_pieces, triangle_area2)
 from .scene import Scene
@@ -32,18 +33,22 @@ _CAPACITY_CACHE: dict = {}
 def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
     cam = scene.camera
     view = world_to_view(cam, geometry.vertices)[geometry.faces]  # (F, 3, 3)
-    pieces = clip_faces(view, cam.near, cam.far)
+    if caps.clip:
+        pieces, crossing = clip_faces(view, cam.near, cam.far), 0
+    else:
+        pieces, crossing = unclipped_faces(view, cam.near, cam.far)
     screen = view_to_screen(cam, pieces.view)
     area = triangle_area2(screen)
     ok = pieces.valid & (jnp.abs(area) > MIN_AREA)
     if scene.cull_backfaces:
         ok = ok & (area > 0)
     soft = scene.raster.mode == "soft"
-    return rasterize_pieces(screen, pieces.view[..., 2], pieces.bary, pieces.face, ok,
-                            width=scene.width, height=scene.height,
-                            k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
-                            perspective=cam.projection == "perspective",
-                            sigma=scene.raster.sigma, caps=caps)
+    fragments, stats = rasterize_pieces(
+        screen, pieces.view[..., 2], pieces.bary if caps.clip else None, pieces.face, ok,
+        width=scene.width,
+        height=scene.height, k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
+        perspective=cam.projection == "perspective", sigma=scene.raster.sigma, caps=caps)
+    return fragments, stats._replace(crossing=crossing)
 
 
 def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
@@ -103,7 +108,10 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     scene = canonicalize(scene)
     key = _capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
-    caps = capacities or _CAPACITY_CACHE.get(key) or default_capacities(3 * scene.num_faces, k)
+    caps = capacities or _CAPACITY_CACHE.get(key)
+    if caps is None:
+        clip = _is_traced(scene) or _crosses_near_or_far(scene)
+        caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -119,6 +127,25 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             _CAPACITY_CACHE[key] = caps
             return out, caps
         caps = capacities_for(stats, caps, k)
+
+
+def _crosses_near_or_far(scene: Scene) -> bool:
+    """Whether any face of the (concrete) scene crosses the near or far plane (NumPy, before
+    tracing: a scene that needs no clipping compiles without it)."""
+    cam = scene.camera
+    eye, target, up = (np.asarray(x, np.float64) for x in (cam.eye, cam.target, cam.up))
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    near, far = float(cam.near), float(cam.far)
+    slack = 1e-5 * max(1.0, abs(far))  # float32 rounding of the traced depths
+    for obj in scene.objects:
+        depth = (np.asarray(obj.mesh.vertices, np.float64) - eye) @ forward
+        d = depth[obj.mesh.faces.array]
+        lo, hi = d.min(1), d.max(1)
+        outside = (hi < near - slack) | (lo > far + slack)
+        inside = (lo >= near + slack) & (hi <= far - slack)
+        if np.any(~inside & ~outside):
+            return True
+    return False
 
 
 def render(scene: Scene, capacities: Capacities | None = None) -> Float[Array, "H W 3"]:
