@@ -1,0 +1,206 @@
+"""Shared pieces of the benchmarks: test scenes, timing, machine facts, tables.
+
+Every number in a table is a value measured in this run (timings are medians over repeats
+after a warm-up call that includes compilation); nothing is estimated or copied.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import io
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: the clock of every timing (tests replace it to check that tables show what was measured)
+clock = time.perf_counter
+
+
+def block(x):
+    import jax
+    return jax.block_until_ready(x)
+
+
+def time_call(fn, repeats: int = 5, warmup: int = 1) -> dict:
+    """Median, min and all wall times (seconds) of `fn()` after `warmup` calls (blocking)."""
+    for _ in range(warmup):
+        block(fn())
+    times = []
+    for _ in range(repeats):
+        start = clock()
+        block(fn())
+        times.append(clock() - start)
+    return {"median": float(np.median(times)), "min": float(np.min(times)), "times": times}
+
+
+# ----------------------------------------------------------------------------- scenes
+
+SUBDIVISIONS = {1280: 3, 5120: 4, 20480: 5, 81920: 6, 327680: 7, 1310720: 8}
+
+
+def sphere_mesh(subdivisions: int):
+    from data_synth.meshes import icosphere
+    return icosphere(subdivisions)
+
+
+def sphere_scene(subdivisions: int = 5, width: int = 256, height: int = 256, *, mode="hard",
+                 k: int = 8, shading: str = "phong", sigma: float = 1e-4, gamma: float = 1e-4,
+                 lights: int = 1, attenuation: bool = True, specular: float = 0.4,
+                 mesh=None):
+    """The peers' benchmark scene (ANCHORS.md): a unit icosphere, camera at distance 3 with
+    a 45 degree field of view, point lights; float dtype follows jax_enable_x64."""
+    import jax.numpy as jnp
+
+    from ..scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject,
+                         StaticArray)
+    v, f = sphere_mesh(subdivisions) if mesh is None else mesh
+    dt = jnp.result_type(float)
+    a = lambda x: jnp.asarray(x, dt)
+    obj = SceneObject(mesh=Mesh(vertices=a(v), normals=None, faces=StaticArray(f)),
+                      material=Material(ambient=a([0.1] * 3), diffuse=a([0.7, 0.5, 0.3]),
+                                        specular=a([specular] * 3), shininess=a(20.0)))
+    positions = [[2.0, 2.0, 3.0], [-2.5, 1.0, 2.0], [0.5, -2.0, 3.0], [1.5, 3.0, -1.0]]
+    light_list = tuple(Light(position=a(positions[i % 4]), intensity=a([1.0] * 3))
+                       for i in range(lights))
+    camera = Camera(eye=a([0.0, 0.0, 3.0]), target=a([0.0] * 3), up=a([0.0, 1.0, 0.0]),
+                    fov_y_deg=a(45.0), ortho_height=a(2.0), near=a(0.1), far=a(100.0))
+    return Scene(background=a([0.0] * 3), camera=camera, ambient_light=a([0.2] * 3),
+                 lights=light_list, attenuation_k=a(1.0) if attenuation else None,
+                 raster=Raster(sigma=a(sigma), gamma=a(gamma), mode=mode, faces_per_pixel=k),
+                 objects=(obj,), width=width, height=height, shading=shading)
+
+
+def loss_grad(scene):
+    """A jitted function: gradient of the image sum with respect to every leaf of `scene`
+    (vertices, material, lights, camera): the forward+backward measured against peers."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from ..render import render
+
+    render(scene)  # sizes the capacities outside the transformation
+    return eqx.filter_jit(eqx.filter_grad(lambda s: jnp.sum(render(s))))
+
+
+# ----------------------------------------------------------------------------- machine
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _ram_gib() -> float | None:
+    try:
+        with open("/proc/meminfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("MemTotal"):
+                    return round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        return None
+    return None
+
+
+def _version(module: str) -> str:
+    from importlib import metadata
+    try:
+        return metadata.version(module)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def machine_info() -> dict:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "cpu": _cpu_model(), "cores": os.cpu_count(), "ram_gib": _ram_gib(),
+        "load_average_at_start": None if load is None else [round(x, 2) for x in load],
+        "python": platform.python_version(),
+        **{name: _version(name) for name in
+           ("jax", "jaxlib", "numpy", "equinox", "optimistix", "optax", "mitsuba", "drjit")},
+        "command": "diffphong bench " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["bench"]
+        else " ".join(sys.argv),
+    }
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def fmt(value) -> str:
+    """The one formatting of a cell, shared by the Markdown and the CSV of a table."""
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return "yes" if value else "no"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        if not np.isfinite(v):
+            return str(v)
+        return f"{v:.4g}"
+    return str(value)
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    columns: list[str]
+    rows: list[list] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def add(self, *row):
+        if len(row) != len(self.columns):
+            raise ValueError(f"table {self.name}: {len(row)} cells for {len(self.columns)} columns")
+        self.rows.append(list(row))
+
+    def cells(self) -> list[list[str]]:
+        return [[fmt(v) for v in row] for row in self.rows]
+
+    def to_markdown(self) -> str:
+        lines = [f"### {self.title}", "", "| " + " | ".join(self.columns) + " |",
+                 "|" + "---|" * len(self.columns)]
+        lines += ["| " + " | ".join(row) + " |" for row in self.cells()]
+        lines += [""] + [f"- {n}" for n in self.notes] + ([""] if self.notes else [])
+        return "\n".join(lines)
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow(self.columns)
+        writer.writerows(self.cells())
+        return buf.getvalue()
+
+    def column(self, name: str) -> list:
+        i = self.columns.index(name)
+        return [row[i] for row in self.rows]
+
+
+def run_worker(spec: dict, timeout: float = 900.0) -> dict:
+    """Runs one measurement in a fresh Python (bench/worker.py): cold compile times and the
+    peak memory of exactly that case. Returns the worker's JSON, or {"error": ...}."""
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    try:
+        proc = subprocess.run([sys.executable, "-m", "diffphong.bench.worker", json.dumps(spec)],
+                              capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:.0f} s"}
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"error": f"exit {proc.returncode}: {tail[:200]}"}
+    return json.loads(lines[-1])

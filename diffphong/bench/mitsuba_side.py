@@ -1,0 +1,132 @@
+"""Side by side with Mitsuba 3 (variant llvm_ad_rgb) on the same mesh and camera, in one run:
+its `direct` integrator at 1 spp against our hard forward render, and its `direct_projective`
+forward+backward (gradient to the vertex positions) against our soft forward+backward
+(gradient to every leaf of the scene, vertices included).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import tempfile
+
+import numpy as np
+
+from .common import Table, block, clock, loss_grad, sphere_mesh, sphere_scene, time_call
+
+_LLVM_GLOBS = ["/usr/lib/x86_64-linux-gnu/libLLVM-1*.so*", "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
+               "/usr/lib/llvm-*/lib/libLLVM*.so*"]
+
+
+def import_mitsuba():
+    """(mitsuba, drjit) with the llvm_ad_rgb variant, or raises RuntimeError saying why."""
+    if "DRJIT_LIBLLVM_PATH" not in os.environ:
+        found = sorted(p for g in _LLVM_GLOBS for p in glob.glob(g))
+        if found:
+            os.environ["DRJIT_LIBLLVM_PATH"] = found[-1]
+    try:
+        import drjit as dr
+        import mitsuba as mi
+    except ImportError as exc:
+        raise RuntimeError(f"mitsuba is not installed ({exc}); pip install mitsuba") from None
+    try:
+        mi.set_variant("llvm_ad_rgb")
+    except Exception as exc:  # noqa: BLE001 - report the reason, whatever it is
+        raise RuntimeError(f"mitsuba variant llvm_ad_rgb unavailable: {exc} (an LLVM shared "
+                           "library is needed, found through DRJIT_LIBLLVM_PATH)") from None
+    return mi, dr
+
+
+def _look_at(mi):
+    t = mi.ScalarTransform4f
+    try:
+        return t().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
+    except TypeError:
+        return t.look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
+
+
+def mitsuba_scene(mi, ply_path: str, side: int, integrator: str):
+    return mi.load_dict({
+        "type": "scene", "integrator": {"type": integrator},
+        "sensor": {"type": "perspective", "fov": 45.0, "fov_axis": "y",
+                   "to_world": _look_at(mi),
+                   "film": {"type": "hdrfilm", "width": side, "height": side,
+                            "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                   "sampler": {"type": "independent", "sample_count": 1}},
+        "light": {"type": "point", "position": [2.0, 2.0, 3.0],
+                  "intensity": {"type": "rgb", "value": [10.0, 10.0, 10.0]}},
+        "mesh": {"type": "ply", "filename": ply_path,
+                 "bsdf": {"type": "diffuse",
+                          "reflectance": {"type": "rgb", "value": [0.7, 0.5, 0.3]}}},
+    })
+
+
+def _mitsuba_times(mi, dr, ply, side, repeats):
+    fwd_scene = mitsuba_scene(mi, ply, side, "direct")
+    state = {"seed": 0}
+
+    def forward():
+        state["seed"] += 1
+        img = mi.render(fwd_scene, spp=1, seed=state["seed"])
+        return np.array(img)
+
+    fwd = time_call(forward, repeats, warmup=2)["median"]
+    bwd_scene = mitsuba_scene(mi, ply, side, "direct_projective")
+    params = mi.traverse(bwd_scene)
+    key = "mesh.vertex_positions"
+
+    def forward_backward():
+        state["seed"] += 1
+        dr.enable_grad(params[key])
+        params.update()
+        img = mi.render(bwd_scene, params, spp=1, seed=state["seed"])
+        dr.backward(dr.mean(img))
+        grad = dr.grad(params[key])
+        out = np.array(grad)
+        dr.disable_grad(params[key])
+        return out
+
+    bwd = time_call(forward_backward, repeats, warmup=2)["median"]
+    return fwd, bwd
+
+
+def run(quick: bool) -> list[Table]:
+    import jax
+
+    from ..render import render
+
+    table = Table("mitsuba", "Side by side with Mitsuba 3 (llvm_ad_rgb), same mesh and camera",
+                  ["faces", "pixels", "ours hard forward ms", "Mitsuba direct 1spp ms",
+                   "ratio hard / direct", "ours soft K=8 fwd+bwd ms",
+                   "Mitsuba direct_projective fwd+bwd ms", "ratio soft / projective"])
+    try:
+        mi, dr = import_mitsuba()
+    except RuntimeError as exc:
+        table.notes.append(f"not run: {exc}")
+        return [table]
+    import trimesh
+
+    cases = [(3, 64)] if quick else [(3, 256), (4, 256), (5, 256)]
+    repeats = 3 if quick else 7
+    with tempfile.TemporaryDirectory() as folder:
+        for sub, side in cases:
+            v, f = sphere_mesh(sub)
+            ply = os.path.join(folder, f"sphere{sub}.ply")
+            trimesh.Trimesh(v, f, process=False).export(ply)
+            try:
+                m_fwd, m_bwd = _mitsuba_times(mi, dr, ply, side, repeats)
+            except Exception as exc:  # noqa: BLE001
+                table.notes.append(f"Mitsuba failed on {len(f)} faces: {type(exc).__name__}: {exc}")
+                continue
+            hard = sphere_scene(sub, side, side)
+            o_fwd = time_call(lambda: render(hard), repeats)["median"]
+            soft = sphere_scene(sub, side, side, mode="soft", k=8)
+            g = loss_grad(soft)
+            o_bwd = time_call(lambda: jax.tree_util.tree_leaves(g(soft)), repeats)["median"]
+            table.add(len(f), f"{side}x{side}", 1e3 * o_fwd, 1e3 * m_fwd, o_fwd / m_fwd,
+                      1e3 * o_bwd, 1e3 * m_bwd, o_bwd / m_bwd)
+    table.notes.append("targets: hard / direct <= 1.0 and soft / projective <= 2.0 at 256x256, "
+                       "~20k faces; medians after warm-up, both measured in this process (Mitsuba first)")
+    table.notes.append("Mitsuba's gradient is to the vertex positions only; ours is to every "
+                       "leaf (vertices, normals none, material, light, camera)")
+    return [table]

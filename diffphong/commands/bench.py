@@ -1,0 +1,28 @@
+"""`diffphong bench [--quick] [--out DIR] [--only NAMES]`: speed against error, scaling,
+model-only-what-is-needed and Mitsuba side by side; tables on stdout, Markdown, CSV and PNG
+plots in DIR."""
+
+from __future__ import annotations
+
+from ..errors import DiffphongError
+
+
+def add_arguments(p):
+    p.add_argument("--quick", action="store_true",
+                   help="small sizes and few repeats (about a minute): checks that it runs")
+    p.add_argument("--out", default="bench_out", help="output folder (default bench_out/)")
+    p.add_argument("--only", default="",
+                   help="comma-separated families to run (default all): "
+                        "speed_error, scaling, model, mitsuba, profile")
+
+
+def run(args) -> int:
+    from ..bench import FAMILIES, run_benchmarks
+
+    names = [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FAMILIES]
+    if unknown:
+        raise DiffphongError(f"--only: {', '.join(unknown)} not a benchmark family; allowed: "
+                             f"{', '.join(FAMILIES)}")
+    run_benchmarks(names, args.quick, args.out)
+    return 0

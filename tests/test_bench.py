@@ -1,0 +1,87 @@
+"""`diffphong bench`: tables are what was measured, Markdown and CSV agree, --quick runs."""
+
+import csv
+import io
+import os
+
+import numpy as np
+import pytest
+
+from diffphong.bench import common
+from diffphong.bench.common import Table, fmt, time_call
+from diffphong.bench.speed_error import pareto
+
+
+def test_time_call_reports_the_measured_intervals(monkeypatch):
+    ticks = iter([0.0, 0.5, 10.0, 10.25, 20.0, 21.0])  # intervals 0.5, 0.25, 1.0
+    monkeypatch.setattr(common, "clock", lambda: next(ticks))
+    calls = []
+    result = time_call(lambda: calls.append(1), repeats=3, warmup=2)
+    assert len(calls) == 5
+    assert result["times"] == [0.5, 0.25, 1.0]
+    assert result["median"] == 0.5 and result["min"] == 0.25
+
+
+def _parse_markdown(text):
+    rows = [l for l in text.splitlines() if l.startswith("|")]
+    cells = [[c.strip() for c in r.strip("|").split("|")] for r in rows]
+    return cells[0], cells[2:]  # header, body (skipping the --- line)
+
+
+def test_markdown_and_csv_carry_the_same_numbers():
+    t = Table("t", "T", ["a", "b", "c"])
+    t.add("x", 1.23456789, 3)
+    t.add("y", None, float("inf"))
+    header, body = _parse_markdown(t.to_markdown())
+    rows = list(csv.reader(io.StringIO(t.to_csv())))
+    assert header == rows[0] == ["a", "b", "c"]
+    assert body == rows[1:] == [["x", "1.235", "3"], ["y", "", "inf"]]
+    with pytest.raises(ValueError):
+        t.add("too", "few")
+
+
+def test_fmt_keeps_four_significant_digits():
+    assert fmt(0.000123456) == "0.0001235"
+    assert fmt(12345.6) == "1.235e+04"
+    assert fmt(True) == "yes" and fmt(np.int32(7)) == "7"
+
+
+def test_pareto_front_by_hand():
+    points = [(1.0, 5.0), (2.0, 3.0), (2.5, 4.0), (3.0, 1.0), (0.5, 9.0), (4.0, 1.0)]
+    assert sorted(pareto(points)) == [0, 1, 3, 4]
+
+
+def test_bench_quick_model_family_writes_consistent_tables(tmp_path):
+    """The cheapest family end to end through the command line: stdout, bench.md and the
+    CSV show the same cells, one row per case."""
+    from diffphong.cli import main
+
+    out = tmp_path / "bench"
+    assert main(["--no-compile-cache", "bench", "--quick", "--only", "model",
+                 "--out", str(out)]) == 0
+    md = (out / "bench.md").read_text()
+    assert "diffphong bench" in md and "jax" in md and "cores" in md
+    header, body = _parse_markdown(md[md.index("### Model"):])
+    rows = list(csv.reader(io.StringIO((out / "model.csv").read_text())))
+    assert rows[0] == header and rows[1:] == body
+    assert len(body) == 6
+    assert os.path.exists(out / "machine.json")
+
+
+def test_bench_rejects_unknown_family(tmp_path, capsys):
+    from diffphong.cli import main
+
+    assert main(["bench", "--only", "nonsense", "--out", str(tmp_path)]) == 2
+    assert "nonsense" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_quick_runs_every_family(tmp_path):
+    from diffphong.cli import main
+
+    out = tmp_path / "bench"
+    assert main(["--no-compile-cache", "bench", "--quick", "--out", str(out)]) == 0
+    for name in ("speed_error", "scaling_faces", "scaling_pixels", "compile", "model"):
+        rows = list(csv.reader(io.StringIO((out / f"{name}.csv").read_text())))
+        assert len(rows) > 1, name
+    assert (out / "speed_error.png").stat().st_size > 1000
