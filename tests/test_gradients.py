@@ -104,8 +104,11 @@ def _assert_report(report, scene):
     names = {p.name for p in scene_parameters(scene)}
     assert {r.parameter for r in report.rows} == names
     # not vacuous: the image depends on every kind of leaf that it can depend on
-    for kind in ("objects.material.diffuse", "lights.position", "lights.intensity",
-                 "ambient_light", "camera.eye", "camera.target", "objects.mesh.vertices"):
+    kinds = ["objects.material.diffuse", "lights.position", "lights.intensity", "ambient_light",
+             "camera.eye", "camera.target", "objects.mesh.vertices"]
+    if (scene.raster.mode, scene.shading, scene.camera.projection) == ("hard", "flat", "perspective"):
+        kinds.remove("camera.target")  # a face's colour depends on the eye only: zero is right
+    for kind in kinds:
         rows = [r for r in report.rows if _kind(r.parameter) == kind]
         assert max(abs(r.finite_difference) for r in rows) > 1e-5, kind
 
