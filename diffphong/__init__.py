@@ -4,6 +4,7 @@ The public API is what this module exports.
 """
 
 from .errors import DiffphongError
+from .gradcheck import GradcheckReport, gradcheck
 from .images import read_image, write_image
 from .raster import Capacities, Fragments
 from .render import rasterize, render, shade_fragments
@@ -11,7 +12,7 @@ from .scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject, l
                     save_scene, scene_from_dict, scene_to_dict)
 
 __all__ = [
-    "Camera", "Capacities", "DiffphongError", "Fragments", "Light", "Material", "Mesh", "Raster",
+    "Camera", "Capacities", "DiffphongError", "Fragments", "GradcheckReport", "gradcheck", "Light", "Material", "Mesh", "Raster",
     "Scene", "SceneObject", "load_scene", "rasterize", "read_image", "render", "save_scene",
     "scene_from_dict", "scene_to_dict", "shade_fragments", "write_image",
 ]
