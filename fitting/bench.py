@@ -1,11 +1,12 @@
 """Fitting benchmark: a 256x256 sphere with 11 free numbers (diffuse and specular triples,
 shininess, k, light position), noise-free target, start 30-50% away.
 
-    python -m fitting.bench [--size 256] [--solver lm] [--x64]
+    python -m fitting.bench [--size 256] [--solver lm] [--x64] [--repeats 5]
 
-prints one JSON object: compile seconds (first fit), the warm fit's solve seconds, the seconds
-until every free number is first within 1e-4 relative error (from the per-step history of the
-warm fit, measured after compilation), iterations and the final relative errors.
+prints one JSON object: compile seconds (first fit), the warm fits' solve seconds, the seconds
+until every free number is first within 1e-4 relative error (from the per-step history of
+each warm fit, measured after compilation; the minimum and the median over `repeats` warm
+fits, since the machine is shared), iterations and the final relative errors.
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ def _scene(folder: str, size: int):
     return scene_from_dict(data, os.path.join(folder, "scene.json"))
 
 
-def fit_benchmark(size: int = 256, solver: str = "lm", threshold: float = 1e-4) -> dict:
+def fit_benchmark(size: int = 256, solver: str = "lm", threshold: float = 1e-4,
+                  repeats: int = 5) -> dict:
     """Runs the benchmark in the current precision (float64 if jax_enable_x64 is on)."""
     import jax
 
@@ -52,22 +54,31 @@ def fit_benchmark(size: int = 256, solver: str = "lm", threshold: float = 1e-4) 
         factors = np.resize(np.array([1.4, 0.65, 1.35, 0.6, 1.45, 0.7]), x_true.size)
         start = fitting.apply(layout, fitting.unconstrained(layout, x_true * factors), truth)
         cold = fitting.fit(start, target, FREE, solver=solver)
-        warm = fitting.fit(start, target, FREE, solver=solver)
+        warms = [fitting.fit(start, target, FREE, solver=solver)
+                 for _ in range(max(1, repeats))]
 
     def rel(theta):
         x = np.asarray(fitting.constrained(layout, np.asarray(theta)), np.float64)
         return np.abs(x - x_true) / np.abs(x_true)
 
-    reached = next((h for h in warm.history if rel(h["theta"]).max() <= threshold), None)
+    def first(w):
+        return next((h for h in w.history if rel(h["theta"]).max() <= threshold), None)
+
+    times = [first(w)["seconds"] if first(w) else float("inf") for w in warms]
+    warm = warms[int(np.argsort(times)[len(times) // 2])]      # the median fit
+    reached = first(warm)
+    solves = sorted(w.solve_seconds for w in warms)
     return {
         "size": size, "faces": truth.num_faces, "free_numbers": layout.size, "solver": solver,
         "dtype": str(np.asarray(warm.theta).dtype), "device": str(jax.devices()[0].device_kind),
         "start_max_relative_error": float(rel(fitting.to_theta(layout, start)).max()),
         "compile_seconds": cold.compile_seconds, "cold_wall_seconds": cold.wall_seconds,
         "warm_wall_seconds": warm.wall_seconds, "warm_compile_seconds": warm.compile_seconds,
-        "warm_solve_seconds": warm.solve_seconds, "iterations": warm.iterations,
+        "warm_solve_seconds": solves[len(solves) // 2], "min_solve_seconds": solves[0],
+        "repeats": len(warms), "iterations": warm.iterations,
         "result": warm.result,
         "seconds_to_threshold": None if reached is None else reached["seconds"],
+        "min_seconds_to_threshold": None if not np.isfinite(min(times)) else min(times),
         "iterations_to_threshold": None if reached is None else reached["iteration"],
         "threshold": threshold,
         "final_max_relative_error": float(rel(warm.theta).max()),
@@ -80,12 +91,14 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--solver", default="lm")
     p.add_argument("--x64", action="store_true", help="run in float64")
+    p.add_argument("--repeats", type=int, default=5, help="warm fits (median and minimum)")
     args = p.parse_args(argv)
     if args.x64:
         import jax
 
         jax.config.update("jax_enable_x64", True)
-    print(json.dumps(fit_benchmark(args.size, args.solver), indent=1))
+    print(json.dumps(fit_benchmark(args.size, args.solver, repeats=args.repeats),
+                     indent=1))
     return 0
 
 

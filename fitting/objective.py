@@ -30,7 +30,7 @@ from diffphong.scene import Scene
 from diffphong.numerics import safe_normalize
 from diffphong.shading import Geometry, phong, scene_geometry
 
-from .params import Layout, apply
+from .params import LINEAR_FIELDS, Layout, Unit, accessor, apply
 
 
 class View(eqx.Module):
@@ -85,6 +85,76 @@ def residuals(theta: Float[Array, " P"], problem: Problem) -> Float[Array, " N"]
     parts = [_view_residual(apply(problem.layout, theta, s), v)
              for s, v in zip(problem.scenes, problem.views)]
     return jnp.concatenate(parts)
+
+
+def set_units(values: Float[Array, " M"], units: Sequence[Unit], scene: Scene) -> Scene:
+    """`scene` with the leaves of `units` set from the concatenation `values` of their
+    entries, as they are (log-stored units: pass theta's logarithms with log=True units)."""
+    getters, vals, start = [], [], 0
+    for u in units:
+        get = accessor(u)
+        v = values[start:start + u.size]
+        v = (jnp.exp(v) if u.log else v).reshape(u.shape)
+        getters.append(get)
+        vals.append(v.astype(jnp.asarray(get(scene)).dtype))
+        start += u.size
+    return eqx.tree_at(lambda s: [g(s) for g in getters], scene, vals)
+
+
+def _unit_residuals(values, units, scenes, views) -> Float[Array, " N"]:
+    """The residuals with only the leaves of `units` (one Unit or a tuple) functions of
+    `values` (their entries concatenated): forward-mode tangents of `values` then enter
+    the model at those leaves only."""
+    units = (units,) if isinstance(units, Unit) else tuple(units)
+    parts = [_view_residual(set_units(values, units, s), v) for s, v in zip(scenes, views)]
+    return jnp.concatenate(parts)
+
+
+def unit_columns(theta, units, scenes, views) -> Float[Array, "N M"]:
+    """dr/d(values of `units`) at theta's values, `scenes` being theta's scenes."""
+    units = tuple(units)
+    values = jnp.concatenate([theta[u.offset:u.offset + u.size] for u in units])
+    return jax.jacfwd(_unit_residuals)(values, units, scenes, views)
+
+
+def jacobian(theta: Float[Array, " P"], problem: Problem, units=None) -> Float[Array, "N P"]:
+    """dr/dtheta (forward mode), built unit by unit: each unit's tangents enter the scene at
+    its own leaf only, so they flow through the part of the model downstream of it (a
+    coefficient's column is a basis image: one multiply; shininess only through the specular
+    power) instead of 11 dense tangents through the whole model: about half the time of
+    `jax.jacfwd(residuals)`. `units`: indices into `problem.layout.units` (default all); the
+    columns come in theta's order of those units."""
+    layout = problem.layout
+    scenes = [apply(layout, theta, s) for s in problem.scenes]
+    chosen = [layout.units[i] for i in (range(len(layout.units)) if units is None else units)]
+    # the coefficients' tangents are one multiply each: one pass for all of them; the
+    # others one pass per unit (their downstream parts of the model differ)
+    linear = tuple(u for u in chosen if u.kind == "object" and u.field in LINEAR_FIELDS)
+    groups = ([linear] if linear else []) + [(u,) for u in chosen if u not in linear]
+    cols = {g: unit_columns(theta, g, scenes, problem.views) for g in groups}
+    pieces = []
+    for g, c in cols.items():
+        start = 0
+        for u in g:
+            pieces.append((u.offset, c[:, start:start + u.size]))
+            start += u.size
+    return jnp.concatenate([c for _, c in sorted(pieces, key=lambda x: x[0])], axis=1)
+
+
+@jax.custom_jvp
+def solver_residuals(theta: Float[Array, " P"], problem: Problem) -> Float[Array, " N"]:
+    """`residuals` whose derivative is the explicit `jacobian` times the tangent, for the
+    solvers: `jax.linearize` (optimistix) then gets J once per step, and lineax's normal
+    equations cost two small matrix products instead of 2P passes through the model. The
+    derivative is with respect to theta only: tangents of `problem` are ignored."""
+    return residuals(theta, problem)
+
+
+@solver_residuals.defjvp
+def _solver_residuals_jvp(primals, tangents):
+    theta, problem = primals
+    dtheta = tangents[0]
+    return residuals(theta, problem), jacobian(theta, problem) @ dtheta
 
 
 def cost(theta: Float[Array, " P"], problem: Problem) -> Float[Array, ""]:

@@ -21,7 +21,8 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .objective import Problem, cost, residuals
+from .objective import Problem, _unit_residuals, cost, residuals, solver_residuals
+from .params import apply
 from .params import LINEAR_FIELDS, POSITIVE_FLOOR, Layout, constrained, unconstrained
 
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
@@ -55,31 +56,45 @@ class SolverConfig(eqx.Module):
 #: (or line search) has shrunk by 4**12 (2**12) without any decrease of the cost, which at the
 #: solution happens once the residual is at rounding level and no Cauchy test can pass
 STALL_STEPS = 12
+#: consecutive rejected steps after which a solve stops when its residual is already at the
+#: rounding floor of the working dtype (FLOOR_ULPS ulps of the weighted data, RMS)
+FLOOR_STALL_STEPS = 3
+FLOOR_ULPS = 10.0
+#: ratio of actual to predicted decrease above which the trust region grows
+#: (optimistix's default 0.99 keeps it constant through long runs of good steps: LM took 33
+#: steps on the benchmark where 0.75, the textbook value, takes 18)
+TRUST_HIGH_CUTOFF = 0.75
 
 
 class GaussNewtonFamily(optx.AbstractGaussNewton):
     """Levenberg-Marquardt, Gauss-Newton (with a backtracking Armijo line search, so that it
     does not overshoot from a far start) or dogleg: optimistix's composition of a descent and
-    a search, plus a stop after `stall` consecutive rejected steps."""
+    a search, plus a stop after `stall` consecutive rejected steps, or FLOOR_STALL_STEPS of
+    them once the residual is at the rounding floor (`floor`, a sum of squares)."""
     rtol: float
     atol: float
     norm: Callable
     descent: optx.AbstractDescent
     search: optx.AbstractSearch
     verbose: Callable
+    floor: jax.Array | float = 0.0
     stall: int = eqx.field(static=True, default=STALL_STEPS)
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
-        return done | (state.num_steps_since_acceptance >= self.stall), result
+        stalled = state.num_steps_since_acceptance
+        at_floor = jnp.sum(state.f_info.residual ** 2) <= self.floor
+        return done | (stalled >= self.stall) | ((stalled >= FLOOR_STALL_STEPS) & at_floor), result
 
 
-def make_solver(config: SolverConfig, dtype=None):
+def make_solver(config: SolverConfig, dtype=None, floor=0.0):
     """The optimistix solver of `config`. The Gauss-Newton family solves its linear systems
     through the normal equations (J^T J is P x P for P free numbers): lineax's QR of the tall
     Jacobian costs 10-40 times more per step here. Cholesky, not SVD: lineax's SVD drops
     singular values below eps * P of the largest, and J^T J of an ordinary 11-parameter
-    fit in float32 has some (Gauss-Newton then stalls far from the solution)."""
+    fit in float32 has some (Gauss-Newton then stalls far from the solution).
+    `floor`: sum of squared residuals at or below which a few rejected steps in a row end
+    the solve (the residual is at rounding level: no step can decrease it)."""
     eps = float(jnp.finfo(dtype or jnp.result_type(float)).eps)
     # The Cauchy test needs the change of every residual below atol + rtol * |r|: with
     # noise-free targets |r| reaches rounding, so atol must be at least a few ulps.
@@ -89,16 +104,16 @@ def make_solver(config: SolverConfig, dtype=None):
         return optx.BFGS(rtol, atol, verbose=verbose)
     if config.solver == "lm":
         descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
-        search = optx.ClassicalTrustRegion()
+        search = optx.ClassicalTrustRegion(high_cutoff=TRUST_HIGH_CUTOFF)
     elif config.solver == "gauss-newton":
         descent = optx.NewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
         search = optx.BacktrackingArmijo()
     elif config.solver == "dogleg":
         descent = optx.DoglegDescent(linear_solver=lx.Normal(lx.Cholesky()))
-        search = optx.ClassicalTrustRegion()
+        search = optx.ClassicalTrustRegion(high_cutoff=TRUST_HIGH_CUTOFF)
     else:
         raise ValueError(f"solver {config.solver!r} is not one of {', '.join(SOLVERS)}")
-    return GaussNewtonFamily(rtol, atol, optx.max_norm, descent, search, verbose)
+    return GaussNewtonFamily(rtol, atol, optx.max_norm, descent, search, verbose, floor)
 
 
 # ------------------------------------------------------------------- progress reporting
@@ -157,13 +172,16 @@ def linear_init(problem: Problem, theta: jax.Array) -> jax.Array:
         return theta
     layout = problem.layout
     x0 = constrained(layout, theta)
-
-    def r_of(c):
-        return residuals(unconstrained(layout, x0.at[idx].set(c)), problem)
-
+    # A's columns are the coefficients' basis images: one forward pass per unit, each with
+    # its tangents entering at its own leaf (see objective.jacobian), in the coefficients'
+    # own units (not their logarithms)
+    scenes = [apply(layout, theta, s) for s in problem.scenes]
+    cols = [jax.jacfwd(_unit_residuals)(x0[u.offset:u.offset + u.size], u._replace(log=False),
+                                        scenes, problem.views)
+            for u in layout.units if u.kind == "object" and u.field in LINEAR_FIELDS]
+    a = jnp.concatenate(cols, axis=1)
     c0 = x0[idx]
-    a = jax.jacfwd(r_of)(c0)
-    b = r_of(c0) - a @ c0
+    b = residuals(theta, problem) - a @ c0
     c, *_ = jnp.linalg.lstsq(a, -b)
     c = jnp.where(jnp.isfinite(c) & (c > POSITIVE_FLOOR), c, c0)
     return unconstrained(layout, x0.at[idx].set(c))
@@ -173,7 +191,25 @@ def linear_init(problem: Problem, theta: jax.Array) -> jax.Array:
 
 
 def _residual_fn(theta, problem):
-    return residuals(theta, problem)
+    return solver_residuals(theta, problem)
+
+
+def _floor(problem: Problem, dtype) -> jax.Array:
+    """Sum of squared residuals at the rounding floor: FLOOR_ULPS ulps of the weighted data."""
+    data = sum(jnp.sum((v.target * v.sqrt_weight) ** 2) for v in problem.views)
+    return (FLOOR_ULPS * float(jnp.finfo(dtype).eps)) ** 2 * data
+
+
+def _least_squares(fn, solver, y0, args, config):
+    options = {} if config.solver == "bfgs" else {"jac": "fwd"}
+    return optx.least_squares(fn, solver, y0, args=args, options=options,
+                              max_steps=config.max_steps, throw=False)
+
+
+def _solve_full(problem: Problem, theta0: jax.Array, config: SolverConfig):
+    solver = make_solver(config, theta0.dtype, _floor(problem, theta0.dtype))
+    sol = _least_squares(_residual_fn, solver, theta0, problem, config)
+    return sol.value, sol.stats["num_steps"], sol.result._value
 
 
 def solve_problem(problem: Problem, theta0: jax.Array, config: SolverConfig):
@@ -187,16 +223,12 @@ def solve_problem(problem: Problem, theta0: jax.Array, config: SolverConfig):
     """
     if config.linear_init:
         theta0 = linear_init(problem, theta0)
-    solver = make_solver(config, theta0.dtype)
-    options = {} if config.solver == "bfgs" else {"jac": "fwd"}
-    sol = optx.least_squares(_residual_fn, solver, theta0, args=problem, options=options,
-                             max_steps=config.max_steps, throw=False)
-    theta = sol.value
+    theta, steps, code = _solve_full(problem, theta0, config)
     final_cost = cost(theta, problem)
     finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
-    code = jnp.where(finite, sol.result._value, optx.RESULTS.nonfinite._value)
+    code = jnp.where(finite, code, optx.RESULTS.nonfinite._value)
     theta = jnp.where(finite, theta, theta0)
-    return theta, {"steps": sol.stats["num_steps"], "result": code,
+    return theta, {"steps": steps, "result": code,
                    "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
 
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .objective import Problem, residuals
+from .objective import Problem, jacobian, residuals
 from .params import Layout, constrained, dx_dtheta
 
 UNIDENTIFIABLE = "unidentifiable"
@@ -66,8 +66,8 @@ def _words(keys: list[str], labels: list[str], layout: Layout) -> str:
 
 
 def residuals_and_jacobian(problem: Problem, theta):
-    """(r, dr/dtheta) at theta: pure, jit it (forward mode, one column per free number)."""
-    return residuals(theta, problem), jax.jacfwd(residuals)(theta, problem)
+    """(r, dr/dtheta) at theta: pure, jit it (forward mode, unit by unit: objective.jacobian)."""
+    return residuals(theta, problem), jacobian(theta, problem)
 
 
 def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -> dict:
