@@ -14,7 +14,7 @@ import numpy as np
 from diffphong.errors import DiffphongError
 from diffphong.scene import Scene
 
-from .objective import Problem, build_problem
+from .objective import Problem, build_problem, cost
 from .params import apply, constrained, grouped, make_layout, to_theta
 from .result import FitResult, grouped_errors
 from .solve import SOLVERS, SolverConfig, multistart_thetas, progress_sink, result_name, \
@@ -122,6 +122,11 @@ def _compiled(fn, *args):
     return _COMPILED[key]
 
 
+def _report_arrays(problem: Problem, theta, theta0):
+    r, jac = residuals_and_jacobian(problem, theta)
+    return {"r": r, "jac": jac, "start_cost": cost(theta0, problem)}
+
+
 def _printer(count: float, background: float, history: list, progress) -> Callable:
     t0 = time.perf_counter()
 
@@ -188,25 +193,34 @@ def fit(scenes: Scene | Sequence[Scene], targets, free, *, solver: str = "lm", m
                       flush=True)
         theta = thetas[best]
         stats = jax.tree.map(lambda x: x[best], stats)
+        final = None
     else:
         config = SolverConfig(solver, rtol, atol, max_steps, linear_init, verbose=True)
-        run = _compiled(solve_problem, problem, theta0, config)
+        run = _compiled(_solve_and_report, problem, theta0, config)
         with progress_sink(_printer(count, background, history, progress)):
             solve_start = time.perf_counter()
-            theta, stats = jax.block_until_ready(run(problem, theta0, config))
+            theta, stats, final = jax.block_until_ready(run(problem, theta0, config))
             solve_seconds = time.perf_counter() - solve_start
     return _finish(problem, scenes, theta, theta0, stats, config, history, count, start, t0,
-                   solve_seconds, tol)
+                   solve_seconds, tol, final)
+
+
+def _solve_and_report(problem: Problem, theta0, config: SolverConfig):
+    """`solve_problem`, plus what the report needs (residuals and Jacobian at the solution,
+    the start's cost) in the same compiled call: one compilation per fit, not three."""
+    theta, stats = solve_problem(problem, theta0, config)
+    r, jac = residuals_and_jacobian(problem, theta)
+    return theta, stats, {"r": r, "jac": jac, "start_cost": cost(theta0, problem)}
 
 
 def _finish(problem: Problem, scenes, theta, theta0, stats, config, history, count, start, t0,
-            solve_seconds, tol) -> FitResult:
-    from .objective import cost
-
+            solve_seconds, tol, final=None) -> FitResult:
     layout = problem.layout
     result = result_name(int(stats["result"]))
-    jac_fn = _compiled(residuals_and_jacobian, problem, theta)
-    r, jac = jax.block_until_ready(jac_fn(problem, theta))
+    if final is None:
+        final = _compiled(_report_arrays, problem, theta, theta0)(problem, theta, theta0)
+    final = jax.device_get(final)
+    r, jac = final["r"], final["jac"]
     info = analyse(problem, theta, tol, r, jac)
     flagged = info["flagged"]
     if result == "successful" and flagged.any():
@@ -215,7 +229,7 @@ def _finish(problem: Problem, scenes, theta, theta0, stats, config, history, cou
     values = {g: np.asarray(v) for g, v in grouped(layout, x).items()}
     fitted = [apply(layout, theta, s) for s in scenes]
     residual = math.sqrt(float(stats["cost"]) / count) if np.isfinite(float(stats["cost"])) else float("inf")
-    start_cost = float(cost(theta0, problem))
+    start_cost = float(final["start_cost"])
     messages = {"successful": "converged",
                 "max_steps_reached": f"stopped after max_steps={config.max_steps} steps "
                                      "without meeting the tolerances",

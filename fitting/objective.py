@@ -167,25 +167,36 @@ def _needs_raster(layout: Layout) -> bool:
     return any(u.kind == "camera" for u in layout.units)
 
 
-def _pixel_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
-    """Per-pixel points, normals and view directions of the drawn pixels with weight."""
+_geometry = eqx.filter_jit(scene_geometry)
+
+
+@eqx.filter_jit
+def _pixel_arrays(scene: Scene, fragments: Fragments):
+    """Per pixel of the image (first fragment): world point, unit normal, view direction and
+    object index: one compiled call per scene structure, instead of ~20 eager operations
+    (each compiled on first use, and dispatched one by one, for every problem)."""
     geometry = scene_geometry(scene)
-    valid = np.asarray(fragments.valid[..., 0])
-    keep = valid & np.any(np.asarray(sqrt_w) > 0, axis=-1)
-    rows, cols = np.nonzero(keep)
-    face = fragments.face[rows, cols, 0]
-    bary = fragments.bary[rows, cols, 0][..., None]
+    face = fragments.face[..., 0]
+    bary = fragments.bary[..., 0, :][..., None]
     corners = geometry.faces[face]
     points = jnp.sum(bary * geometry.vertices[corners], -2)
     normals = safe_normalize(jnp.sum(bary * geometry.vertex_normals[corners], -2))
-    rest = ~valid
+    return points, normals, view_direction(scene.camera, points), geometry.face_object[face]
+
+
+def _pixel_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
+    """Per-pixel points, normals and view directions of the drawn pixels with weight."""
+    points, normals, view_dirs, obj = jax.device_get(_pixel_arrays(scene, fragments))
+    valid = np.asarray(fragments.valid[..., 0])
+    keep = valid & np.any(np.asarray(sqrt_w) > 0, axis=-1)
+    rows, cols = np.nonzero(keep)
+    dtype = points.dtype
     bg = (np.asarray(scene.background)[None, None, :] - np.asarray(target)) * np.asarray(sqrt_w)
-    background = jnp.asarray(np.sum(np.where(rest[..., None], bg, 0.0) ** 2), points.dtype)
-    return View(target=jnp.asarray(target[rows, cols], points.dtype),
-                sqrt_weight=jnp.asarray(sqrt_w[rows, cols], points.dtype),
-                background=background, points=points, normals=normals,
-                view_dirs=view_direction(scene.camera, points),
-                object_index=geometry.face_object[face], kind="pixels")
+    background = np.asarray(np.sum(np.where(~valid[..., None], bg, 0.0) ** 2), dtype)
+    return View(target=np.asarray(target[rows, cols], dtype),
+                sqrt_weight=np.asarray(sqrt_w[rows, cols], dtype),
+                background=background, points=points[rows, cols], normals=normals[rows, cols],
+                view_dirs=view_dirs[rows, cols], object_index=obj[rows, cols], kind="pixels")
 
 
 def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
@@ -209,7 +220,7 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
             views.append(_pixel_view(scene, fragments, target, sqrt_w))
         else:
             views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),
-                              jnp.zeros((), dtype), geometry=scene_geometry(scene),
+                              jnp.zeros((), dtype), geometry=_geometry(scene),
                               fragments=fragments, kind="image"))
     if sum(int(np.prod(v.target.shape)) for v in views) <= layout.size:
         raise DiffphongError(f"the targets have {sum(int(np.prod(v.target.shape)) for v in views)} "

@@ -18,6 +18,7 @@ import re
 from typing import Callable, NamedTuple, Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -174,37 +175,56 @@ def make_layout(free: str | Sequence[str], scenes: Sequence[Scene]) -> Layout:
     return Layout(tuple(units), tuple(dict.fromkeys(names)))
 
 
-def to_theta(layout: Layout, scene: Scene) -> jnp.ndarray:
+def _xp(*arrays):
+    """jax.numpy while tracing, NumPy for concrete values: the host-side calls (starts,
+    reports) then run no eager JAX operation (each compiles on first use, and costs a
+    dispatch)."""
+    return jnp if any(isinstance(a, jax.core.Tracer) for a in arrays) else np
+
+
+def to_theta(layout: Layout, scene: Scene):
     """The unconstrained vector holding `scene`'s values of the free leaves."""
+    leaves = [accessor(u)(scene) for u in layout.units]
+    xp = _xp(*leaves)
     parts = []
-    for u in layout.units:
-        x = jnp.ravel(jnp.asarray(accessor(u)(scene)))
-        parts.append(jnp.log(jnp.maximum(x, POSITIVE_FLOOR)) if u.log else x)
-    return jnp.concatenate(parts)
+    for u, leaf in zip(layout.units, leaves):
+        x = xp.ravel(xp.asarray(leaf))
+        parts.append(xp.log(xp.maximum(x, POSITIVE_FLOOR)) if u.log else x)
+    return xp.concatenate(parts)
 
 
-def constrained(layout: Layout, theta) -> jnp.ndarray:
+def _log_mask(layout: Layout) -> np.ndarray:
+    return np.concatenate([np.full(u.size, u.log) for u in layout.units])
+
+
+def constrained(layout: Layout, theta):
     """theta mapped to the parameters' own values (exp of the log-stored ones)."""
-    log_mask = np.concatenate([np.full(u.size, u.log) for u in layout.units])
-    return jnp.where(log_mask, jnp.exp(jnp.where(log_mask, theta, 0.0)), theta)
+    xp, log_mask = _xp(theta), _log_mask(layout)
+    theta = xp.asarray(theta)
+    return xp.where(log_mask, xp.exp(xp.where(log_mask, theta, 0.0)), theta)
 
 
-def unconstrained(layout: Layout, x) -> jnp.ndarray:
-    log_mask = np.concatenate([np.full(u.size, u.log) for u in layout.units])
-    return jnp.where(log_mask, jnp.log(jnp.maximum(jnp.where(log_mask, x, 1.0), POSITIVE_FLOOR)), x)
+def unconstrained(layout: Layout, x):
+    xp, log_mask = _xp(x), _log_mask(layout)
+    x = xp.asarray(x)
+    return xp.where(log_mask, xp.log(xp.maximum(xp.where(log_mask, x, 1.0), POSITIVE_FLOOR)), x)
 
 
-def dx_dtheta(layout: Layout, theta) -> jnp.ndarray:
+def dx_dtheta(layout: Layout, theta):
     """Derivative of each constrained value with respect to its theta entry (the delta method)."""
-    log_mask = np.concatenate([np.full(u.size, u.log) for u in layout.units])
-    return jnp.where(log_mask, constrained(layout, theta), 1.0)
+    xp = _xp(theta)
+    return xp.where(_log_mask(layout), constrained(layout, theta), 1.0)
 
 
 def apply(layout: Layout, theta, scene: Scene) -> Scene:
     """`scene` with its free leaves set from theta (differentiable in theta)."""
     x = constrained(layout, theta)
-    values = [x[u.offset:u.offset + u.size].reshape(u.shape).astype(jnp.asarray(accessor(u)(scene)).dtype)
-              for u in layout.units]
+    traced = _xp(x) is jnp
+    values = []
+    for u in layout.units:
+        leaf = accessor(u)(scene)
+        v = x[u.offset:u.offset + u.size].reshape(u.shape).astype(leaf.dtype)
+        values.append(v if traced else jnp.asarray(v))
     accessors = [accessor(u) for u in layout.units]
     return eqx.tree_at(lambda s: [a(s) for a in accessors], scene, values)
 

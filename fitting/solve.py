@@ -241,6 +241,7 @@ def multistart_thetas(problem: Problem, theta0: jax.Array, n: int, key: jax.Arra
     """theta0 and `n` more starts: shininess log-uniform in [2, 200]; each free light position
     at its own distance from the objects' centre, in a random direction on the camera's side."""
     layout, scene = problem.layout, problem.scenes[0]
+    theta0 = jnp.asarray(theta0)
     centre = jnp.mean(jnp.concatenate([o.mesh.vertices for o in scene.objects]), axis=0)
     towards_eye = scene.camera.eye - centre
     starts = [theta0]
