@@ -85,6 +85,7 @@ def _write_problems(folder):
         ts.write_scene(folder, start, meshes, name=f"start_{i}.json")
 
 
+@pytest.mark.slow  # a subprocess with 2 simulated devices compiles a batch: ~70 s
 def test_two_devices_split_the_batch_and_match_fitting_alone(tmp_path):
     _write_problems(tmp_path)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",

@@ -67,6 +67,7 @@ def _env():
     return env
 
 
+@pytest.mark.slow  # two JAX processes compile the same fit: ~100 s on 2 shared cores
 def test_two_processes_gather_what_one_process_computes(tmp_path):
     _write_problems(tmp_path)
     port = str(_free_port())

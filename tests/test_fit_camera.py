@@ -6,6 +6,7 @@ import os
 import re
 
 import numpy as np
+import pytest
 
 import diffphong
 
@@ -13,6 +14,7 @@ EXAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
                        "fit_camera.py")
 
 
+@pytest.mark.slow  # soft-mode Jacobians compile for ~50 s
 def test_fit_camera_quick(tmp_path, capsys):
     spec = importlib.util.spec_from_file_location("example_fit_camera", EXAMPLE)
     module = importlib.util.module_from_spec(spec)
