@@ -46,8 +46,12 @@ def run_benchmarks(names: list[str] | None, quick: bool, out: str, stream=sys.st
     info["quick"] = quick
     atomic_write_json(os.path.join(out, "machine.json"), info)
     tables, plots = [], []
+    from ..render import _CAPACITY_CACHE
     for name in names:
         module = family(name)
+        # Capacities only grow within a process (render.py); a family that ran a wide soft
+        # sigma must not leave the next one sorting oversized pair lists.
+        _CAPACITY_CACHE.clear()
         found = module.run(quick)
         for table in found:
             stream.write(table.to_markdown() + "\n")

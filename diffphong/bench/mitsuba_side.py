@@ -31,6 +31,7 @@ def import_mitsuba():
         raise RuntimeError(f"mitsuba is not installed ({exc}); pip install mitsuba") from None
     try:
         mi.set_variant("llvm_ad_rgb")
+        mi.set_log_level(mi.LogLevel.Error)
     except Exception as exc:  # noqa: BLE001 - report the reason, whatever it is
         raise RuntimeError(f"mitsuba variant llvm_ad_rgb unavailable: {exc} (an LLVM shared "
                            "library is needed, found through DRJIT_LIBLLVM_PATH)") from None
