@@ -171,7 +171,7 @@ def linear_init(problem: Problem, theta: jax.Array) -> jax.Array:
     if idx.size == 0:
         return theta
     layout = problem.layout
-    x0 = constrained(layout, theta)
+    x0 = jnp.asarray(constrained(layout, theta))  # NumPy when theta is a concrete array
     # A's columns are the coefficients' basis images: one forward pass per unit, each with
     # its tangents entering at its own leaf (see objective.jacobian), in the coefficients'
     # own units (not their logarithms)
