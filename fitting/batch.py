@@ -36,7 +36,7 @@ from diffphong.raster import Fragments
 from diffphong.scene import Mesh as SceneMesh, Scene, SceneObject, StaticArray
 from diffphong.shading import Geometry
 
-from .fitter import check_inputs
+from .fitter import check_inputs, result_message
 from .objective import Problem, View, build_problem, cost
 from .params import Layout, apply, constrained, grouped, make_layout, to_theta
 from .result import FitResult, grouped_errors
@@ -344,12 +344,6 @@ def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: fl
             result = "unidentifiable"
         count = prepared.counts[i]
         c = float(out["cost"][i])
-        messages = {"successful": "converged",
-                    "max_steps_reached": f"stopped after max_steps={config.max_steps} steps "
-                                         "without meeting the tolerances",
-                    "nonfinite": "the solve produced non-finite values; the start is returned",
-                    "unidentifiable": "; ".join(u["message"] for u in
-                                                info["identifiability"]["unidentifiable"])}
         x = np.asarray(constrained(layout, theta), np.float64)
         results.append(FitResult(
             scene=apply(layout, jnp.asarray(theta), prepared.scenes[i]),
@@ -360,7 +354,7 @@ def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: fl
             result=result, success=result == "successful", solver=config.solver,
             wall_seconds=wall_seconds, compile_seconds=compile_seconds,
             identifiability=info["identifiability"], history=[],
-            message=messages.get(result, result), theta=theta, labels=tuple(layout.labels()),
+            message=result_message(result, config, info), theta=theta, labels=tuple(layout.labels()),
             covariance=info["covariance"],
             start_residual=math.sqrt(float(out["start_cost"][i]) / count)))
     return results

@@ -230,12 +230,6 @@ def _finish(problem: Problem, scenes, theta, theta0, stats, config, history, cou
     fitted = [apply(layout, theta, s) for s in scenes]
     residual = math.sqrt(float(stats["cost"]) / count) if np.isfinite(float(stats["cost"])) else float("inf")
     start_cost = float(final["start_cost"])
-    messages = {"successful": "converged",
-                "max_steps_reached": f"stopped after max_steps={config.max_steps} steps "
-                                     "without meeting the tolerances",
-                "nonfinite": "the solve produced non-finite values; the start is returned",
-                "unidentifiable": "; ".join(u["message"] for u in
-                                            info["identifiability"]["unidentifiable"])}
     return FitResult(
         scene=fitted[0] if len(fitted) == 1 else fitted, values=values,
         standard_errors=grouped_errors(layout, info["standard_errors"], flagged),
@@ -244,6 +238,19 @@ def _finish(problem: Problem, scenes, theta, theta0, stats, config, history, cou
         wall_seconds=time.perf_counter() - start, compile_seconds=compile_seconds_since(t0),
         solve_seconds=solve_seconds,
         identifiability=info["identifiability"], history=history,
-        message=messages.get(result, result), theta=np.asarray(theta),
+        message=result_message(result, config, info), theta=np.asarray(theta),
         labels=tuple(layout.labels()), covariance=info["covariance"],
         start_residual=math.sqrt(start_cost / count))
+
+
+def result_message(result: str, config, info: dict) -> str:
+    """The words for a fit's result code (FitResult.message)."""
+    if result == "successful":
+        return "converged"
+    if result == "max_steps_reached":
+        return f"stopped after max_steps={config.max_steps} steps without meeting the tolerances"
+    if result == "nonfinite":
+        return "the solve produced non-finite values; the start is returned"
+    if result == "unidentifiable":
+        return "; ".join(u["message"] for u in info["identifiability"]["unidentifiable"])
+    return result
