@@ -23,7 +23,6 @@ import _common  # noqa: E402
 def main(argv=None) -> dict:
     args = _common.parse(__doc__.splitlines()[0], argv, "anneal_sigma")
     _common.setup_path()
-    import dataclasses
 
     import equinox as eqx
     import jax
@@ -48,8 +47,12 @@ def main(argv=None) -> dict:
     }
     path = write_scene(args.out, scene, {"blob.obj": blob(detail, 0.15, 2, seed=1)}, "truth.json")
     truth = diffphong.load_scene(path)
-    hard = dataclasses.replace(truth, raster=dataclasses.replace(truth.raster, mode="hard"))
-    target = jax.block_until_ready(diffphong.render(hard))  # the "photograph": hard mode
+    # The "photograph": the same soft model at the schedule's last, sharpest sigma. Against a
+    # hard-mode target the blurred stages fit a different image model, and even the sharpest
+    # stage keeps a bias of a few hundredths of the camera distance at the silhouette.
+    final = eqx.tree_at(lambda s: s.raster.sigma, truth,
+                        jnp.asarray(schedule[-1], truth.raster.sigma.dtype))
+    target = jax.block_until_ready(diffphong.render(final))
     true_eye = np.asarray(truth.camera.eye, float)
     current = eqx.tree_at(lambda s: s.camera.eye, truth, truth.camera.eye + jnp.asarray(
         [0.35, -0.25, 0.3], truth.camera.eye.dtype))
@@ -71,7 +74,7 @@ def main(argv=None) -> dict:
               f"{result.compile_seconds:>10.2f} {traces:>16d}")
 
     figure = os.path.join(args.out, "anneal_sigma.png")
-    _common.image_row([target] + images, ["target (hard)"] + [f"sigma {r[0]:.0e}" for r in rows],
+    _common.image_row([target] + images, [f"target (sigma {schedule[-1]:.0e})"] + [f"sigma {r[0]:.0e}" for r in rows],
                       figure)
     print(f"wrote {figure}")
     checks = _common.Checks()

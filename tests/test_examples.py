@@ -62,10 +62,6 @@ def test_joint_fit(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "known defect, open: on the current tree the quick schedule ends 0.0107 camera distances from "
-    "the true eye (the example claims <= 0.01); the first stage (sigma 3e-3 against a hard "
-    "target) barely moves the eye. The no-recompile checks pass."))
 def test_anneal_sigma(tmp_path):
     r = run_example("anneal_sigma", tmp_path)
     traces = [row[4] for row in r["rows"]]
