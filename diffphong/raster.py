@@ -2,11 +2,12 @@
 
 Two passes, as in DESIGN.md:
 
-1. *Selection* (integer work, no gradient): every drawable piece goes into the 8x8-pixel tiles
-   that its screen box (widened by the soft margin) touches, as (tile, piece) pairs; one sort
-   by (tile, nearest depth) gives each tile its candidate list; each pixel of a tile tests its
-   tile's candidates and keeps the nearest one (hard) or the `K` nearest whose coverage
-   exceeds 1e-4 (soft). Capacities (pairs, candidates per tile) are static; the counts that
+1. *Selection* (integer work, no gradient): every drawable piece goes into the tiles (TILE x
+   TILE pixels) that its screen box (widened by the soft margin) touches, as (tile, piece)
+   pairs packed into one int32 key; one sort gives each tile its candidate list; chunks of
+   tiles, busiest first, test their candidates pixel by pixel and keep the nearest one (hard)
+   or the `K` nearest whose coverage exceeds 1e-4 (soft), by integer min/max on keys that pack
+   depth and candidate slot. Capacities (pairs, candidates per tile) are static; the counts that
    would be needed are returned so that the caller can detect an overflow and retry, never
    dropping a face silently.
 2. *Fragments* (differentiable): for the selected pieces only, barycentrics, depth and the
