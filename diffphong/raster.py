@@ -88,44 +88,6 @@ def triangle_area2(tri: Float[Array, "... 3 2"]) -> Array:
     return _cross2(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
 
 
-def _barycentric(tri: Array, p: Array, area: Array) -> Array:
-    """Screen-space barycentrics of points p (..., 2) in triangles tri (..., 3, 2)."""
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    w0 = _cross2(c - b, p - b)
-    w1 = _cross2(a - c, p - c)
-    w2 = _cross2(b - a, p - a)
-    return jnp.stack([w0, w1, w2], axis=-1) / area[..., None]
-
-
-def _boundary_dist2(tri: Array, p: Array) -> Array:
-    """Squared distance from p to the nearest of the triangle's three edge segments."""
-    best = None
-    for i in range(3):
-        a, b = tri[..., i, :], tri[..., (i + 1) % 3, :]
-        e = b - a
-        t = jnp.clip(safe_divide(jnp.sum((p - a) * e, -1), jnp.sum(e * e, -1)), 0.0, 1.0)
-        q = a + t[..., None] * e
-        d2 = jnp.sum((p - q) ** 2, -1)
-        best = d2 if best is None else jnp.minimum(best, d2)
-    return best
-
-
-def _correct(bary: Array, z: Array, perspective: bool) -> tuple[Array, Array]:
-    """Perspective-correct barycentrics (from screen-space ones) and the depth they give."""
-    if not perspective:
-        return bary, jnp.sum(bary * z, -1)
-    w = bary / z
-    s = jnp.sum(w, -1)
-    s = jnp.where(s > 0, s, 1.0)
-    return w / s[..., None], 1.0 / s
-
-
-def _clip_bary(bary: Array) -> Array:
-    b = jnp.maximum(bary, 0.0)
-    s = jnp.sum(b, -1, keepdims=True)
-    return b / jnp.where(s > 0, s, 1.0)
-
-
 # ----------------------------------------------------------------------------- selection
 
 

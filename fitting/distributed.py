@@ -24,7 +24,7 @@ import numpy as np
 from diffphong.errors import DiffphongError
 from diffphong.scene import scene_to_dict
 
-from .batch import (AXIS, Shapes, _config, chunk_size, finish, padded_to, prepare_problems,
+from .batch import (Shapes, _config, chunk_size, finish, padded_to, prepare_problems,
                     problem_mesh, solve_prepared)
 from .uncertainty import TOLERANCE
 

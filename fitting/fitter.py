@@ -8,7 +8,6 @@ from typing import Callable, Sequence
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from diffphong.errors import DiffphongError

@@ -21,7 +21,6 @@ flagged ones held at their fitted values). Flagged ones are reported as "unident
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

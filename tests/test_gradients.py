@@ -22,14 +22,13 @@ is marked slow because every scene structure compiles its own gradient (tens of 
 import re
 
 import jax
-import numpy as np
 import pytest
 
 import diffphong
 from diffphong.cli import main as cli_main
 from diffphong.errors import DiffphongError
 from diffphong.gradcheck import gradcheck, scene_parameters
-from scenes import (grid_plane, icosphere, material, orthographic_camera, perspective_camera,
+from scenes import (icosphere, material, orthographic_camera, perspective_camera,
                     rotation, scene_dict, torus, transformed, uv_sphere, write_scene)
 
 # the second light is kept off the tangent planes of mesh vertices: at N.L = 0 exactly, max(N.L, 0)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from reference import (clip_triangle, load_obj, parse_scene, render_hard, render_soft,
+from reference import (clip_triangle, load_obj, render_hard, render_soft,
                        vertex_normals)
 from scenes import (grid_plane, icosphere, material, orthographic_camera,
                     perspective_camera, rotation, scene_dict, transformed, with_changes,

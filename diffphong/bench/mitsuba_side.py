@@ -12,7 +12,7 @@ import tempfile
 
 import numpy as np
 
-from .common import Table, block, clock, loss_grad, sphere_mesh, sphere_scene, time_call
+from .common import Table, loss_grad, sphere_mesh, sphere_scene, time_call
 
 _LLVM_GLOBS = ["/usr/lib/x86_64-linux-gnu/libLLVM-1*.so*", "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
                "/usr/lib/llvm-*/lib/libLLVM*.so*"]

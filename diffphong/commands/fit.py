@@ -90,6 +90,7 @@ def preview_image(targets, fitted):
 def run(args) -> int:
     import numpy as np
 
+    from ..atomic import atomic_path
     from ..images import read_image, write_image
     from ..render import render
     from ..scene import load_scene, save_scene
@@ -153,8 +154,11 @@ def run(args) -> int:
         report["views"] = [{"scene": s, "target": t,
                             "residual": float(np.sqrt(np.mean((im - tg) ** 2)))}
                            for (s, t), im, tg in zip(views, images, targets)]
-    write_image(preview, preview_image(targets, images))
-    save_scene(fitted[0], args.output, extra={"fit": report})
+    # Both files are written in full to temporaries first and renamed together at the end, so
+    # an interrupted or failed write leaves neither (not a preview without its fitted scene).
+    with atomic_path(args.output) as scene_tmp, atomic_path(preview) as preview_tmp:
+        write_image(preview_tmp, preview_image(targets, images))
+        save_scene(fitted[0], scene_tmp, extra={"fit": report})
     print(f"fit {result.result} after {result.iterations} steps ({result.solver}): residual "
           f"{result.residual:.3e} (start {result.start_residual:.3e}), {result.wall_seconds:.2f} s "
           f"({result.compile_seconds:.2f} s compiling) -> {args.output}, {preview}",
