@@ -38,28 +38,48 @@ def _scene(folder: str, size: int):
     return scene_from_dict(data, os.path.join(folder, "scene.json"))
 
 
-def fit_benchmark(size: int = 256, solver: str = "lm", threshold: float = 1e-4,
-                  repeats: int = 5) -> dict:
-    """Runs the benchmark in the current precision (float64 if jax_enable_x64 is on)."""
-    import jax
-
+def benchmark_problem(size: int = 256, noise: float = 0.0, seed: int = 0):
+    """The benchmark's truth scene, its target image (plus Gaussian noise of standard
+    deviation `noise` on every pixel and channel, from `seed`), the start scene (every free
+    number 30-45% away), the layout of FREE and the true free numbers (float64), in the
+    current precision: `(truth, target, start, layout, x_true)`."""
     import diffphong
     import fitting
 
     with tempfile.TemporaryDirectory() as folder:
         truth = _scene(folder, size)
-        target = np.asarray(diffphong.render(truth))
-        layout = fitting.make_layout(FREE, [truth])
-        x_true = np.asarray(fitting.constrained(layout, fitting.to_theta(layout, truth)), np.float64)
-        factors = np.resize(np.array([1.4, 0.65, 1.35, 0.6, 1.45, 0.7]), x_true.size)
-        start = fitting.apply(layout, fitting.unconstrained(layout, x_true * factors), truth)
-        cold = fitting.fit(start, target, FREE, solver=solver)
-        warms = [fitting.fit(start, target, FREE, solver=solver)
-                 for _ in range(max(1, repeats))]
+    target = np.asarray(diffphong.render(truth))
+    if noise:
+        rng = np.random.default_rng(seed)
+        target = (target + noise * rng.standard_normal(target.shape)).astype(target.dtype)
+    layout = fitting.make_layout(FREE, [truth])
+    x_true = np.asarray(fitting.constrained(layout, fitting.to_theta(layout, truth)), np.float64)
+    factors = np.resize(np.array([1.4, 0.65, 1.35, 0.6, 1.45, 0.7]), x_true.size)
+    start = fitting.apply(layout, fitting.unconstrained(layout, x_true * factors), truth)
+    return truth, target, start, layout, x_true
+
+
+def relative_errors(layout, theta, x_true) -> np.ndarray:
+    """|x - x_true| / |x_true| of every free number, x the constrained values of theta."""
+    import fitting
+
+    x = np.asarray(fitting.constrained(layout, np.asarray(theta)), np.float64)
+    return np.abs(x - x_true) / np.abs(x_true)
+
+
+def fit_benchmark(size: int = 256, solver: str = "lm", threshold: float = 1e-4,
+                  repeats: int = 5) -> dict:
+    """Runs the benchmark in the current precision (float64 if jax_enable_x64 is on)."""
+    import jax
+
+    import fitting
+
+    truth, target, start, layout, x_true = benchmark_problem(size)
+    cold = fitting.fit(start, target, FREE, solver=solver)
+    warms = [fitting.fit(start, target, FREE, solver=solver) for _ in range(max(1, repeats))]
 
     def rel(theta):
-        x = np.asarray(fitting.constrained(layout, np.asarray(theta)), np.float64)
-        return np.abs(x - x_true) / np.abs(x_true)
+        return relative_errors(layout, theta, x_true)
 
     def first(w):
         return next((h for h in w.history if rel(h["theta"]).max() <= threshold), None)
