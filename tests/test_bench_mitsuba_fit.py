@@ -1,0 +1,109 @@
+"""Benchmark family mitsuba_fit: the quick run's tables show what was measured, our fitter's
+recovered values are within the reported error of the truth, Mitsuba's Adam loss decreases."""
+
+import numpy as np
+import pytest
+
+from diffphong.bench import common
+from diffphong.bench.common import fmt
+
+#: the truth, written out here (not taken from the module): reflectance RGB, light position
+TRUTH = np.array([0.7, 0.5, 0.3, 2.0, 2.0, 3.0])
+#: the fake clock's tick: every interval timed through common.clock is exactly this long
+TICK = 0.5
+
+
+def _error(x):
+    return float(np.max(np.abs(np.asarray(x, np.float64) - TRUTH) / TRUTH))
+
+
+@pytest.fixture(scope="module")
+def quick():
+    """run(True) once, every common.clock call advancing a fake clock by TICK."""
+    from diffphong.bench import mitsuba_fit
+
+    ticks = iter(np.arange(0.0, 1e6, TICK))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(common, "clock", lambda: float(next(ticks)))
+        tables = mitsuba_fit.run(True)
+    return mitsuba_fit, tables
+
+
+def _need_mitsuba():
+    pytest.importorskip("mitsuba")
+    from diffphong.bench.mitsuba_side import import_mitsuba
+    try:
+        import_mitsuba()
+    except RuntimeError as exc:
+        pytest.skip(str(exc))
+
+
+def _row(table, prefix):
+    return dict(zip(table.columns, next(r for r in table.rows if str(r[0]).startswith(prefix))))
+
+
+def test_time_to_threshold_by_hand():
+    from diffphong.bench.mitsuba_fit import time_to
+    seconds, errors = [0.5, 1.0, 1.5, 2.0], [0.3, 0.05, 0.2, 0.001]
+    assert time_to(seconds, errors, 0.1) == (1.0, 2)
+    assert time_to(seconds, errors, 0.01) == (2.0, 4)
+    assert time_to(seconds, errors, 1e-4) is None
+    assert time_to(seconds, errors, 0.3) == (0.5, 1)
+
+
+def test_quick_tables_show_the_measured_times(quick, tmp_path):
+    _need_mitsuba()
+    module, tables = quick
+    table, grid = tables
+    config = module.QUICK
+    mitsuba = _row(table, "Mitsuba")
+    # every Adam iteration is one clock interval (TICK), the warm-up two of them
+    assert mitsuba["total s"] == TICK * config.iterations
+    assert mitsuba["compile / warm-up s"] == 2 * TICK
+    assert [fmt(v) for v in grid.column("median s / iteration")] == [fmt(TICK)] * len(
+        config.learning_rates)
+    assert grid.column("best").count(True) == 1
+    best = table.curves["mitsuba"]["best"]
+    for t in module.THRESHOLDS:
+        cell = mitsuba[f"s to {t:g}"]
+        hit = next((i for i, e in enumerate(best["errors"]) if e <= t), None)
+        if hit is None:
+            assert cell.startswith(f"not reached in {config.iterations} iterations")
+            assert f"{_error(best['values'][-1]):.2g}" in cell
+        else:
+            assert cell == TICK * (hit + 1)
+    ours = _row(table, "ours")
+    assert ours["total s"] == TICK                      # the warm fit's wall time, one interval
+    assert ours["compile / warm-up s"] > 0
+    hist = table.curves["ours"]
+    ratio = _row(table, "ratio")
+    for t in module.THRESHOLDS:
+        first = next(s for s, e in zip(hist["seconds"], hist["errors"]) if e <= t)
+        assert ours[f"s to {t:g}"] == first > 0
+        m = next((TICK * (i + 1) for i, e in enumerate(best["errors"]) if e <= t), None)
+        expected = (f"> {TICK * config.iterations / first:.3g} (Adam did not reach it)"
+                    if m is None else m / first)
+        assert ratio[f"s to {t:g}"] == expected
+    paths = module.plot(tables, str(tmp_path))
+    assert len(paths) == 1 and (tmp_path / "mitsuba_fit.png").stat().st_size > 1000
+
+
+def test_our_fit_is_within_its_reported_error(quick):
+    _, tables = quick
+    table = tables[0]
+    ours = table.curves["ours"]
+    error = _error(ours["values"])                      # from the fitted scene, computed here
+    reported = _row(table, "ours")["final max rel. error"]
+    assert error <= 1e-4
+    assert error == pytest.approx(reported, rel=1e-6, abs=1e-12)
+    assert isinstance(_row(table, "ours")["s to 0.0001"], float)
+
+
+def test_mitsuba_adam_loss_decreases(quick):
+    _need_mitsuba()
+    _, tables = quick
+    start_error = _error(TRUTH * np.array([1.4, 0.65, 1.35, 1.3, 0.7, 1.3]))
+    for run in tables[0].curves["mitsuba"]["runs"]:
+        losses = run["losses"]
+        assert np.mean(losses[-5:]) < 0.5 * losses[0], run["lr"]
+        assert _error(run["values"][-1]) < start_error, run["lr"]
