@@ -327,9 +327,9 @@ def run(quick: bool, config: Config | None = None) -> list[Table]:
         "mean |start value| of that key; of the grid in mitsuba_fit_lr the best (most "
         "thresholds reached, then least time to the tightest, then lowest final error) is "
         f"reported; {config.iterations} iterations at most; warm-up = 2 iterations before "
-        "timing (kernel compilation); error floor = Adam started at the truth, "
-        f"{config.floor_iterations} iterations at the best lr (Monte Carlo noise of target and "
-        "iterations)")
+        "timing (kernel compilation); error floor = the errors of Adam started at the truth, "
+        f"{config.floor_iterations} iterations at the best lr (how far its steps wander under "
+        "the Monte Carlo noise of target and gradients)")
     notes.append(
         f"ours: fitting.fit(start, target, {FREE!r}) (Levenberg-Marquardt) on the equivalent "
         "diffphong scene (hard mode, per-pixel Phong, specular 0, ambient 0), noise-free target; "
@@ -368,7 +368,7 @@ def plot(tables, out_dir) -> list[str]:
                     label=f"Mitsuba 3 Adam, lr {r['lr']:g}" + (" (best)" if best else ""))
     ours = curves["ours"]
     ax.plot(ours["seconds"], np.maximum(ours["errors"], floor), "k-o", ms=4,
-            label=f"ours, LM (error 0 drawn at {floor:g})")
+            label=f"ours, LM (errors below {floor:g} drawn at {floor:g})")
     for t in THRESHOLDS:
         ax.axhline(t, color="grey", ls=":", lw=0.8)
     ax.set_xscale("log")
