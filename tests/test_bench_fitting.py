@@ -62,8 +62,13 @@ def test_times_in_the_table_come_from_the_clock(measured):
             assert row[col] == ("not reached" if first is None else first)
     row, _ = _row(table, "lm")
     assert row["to 1e-4 / render"] == row["to 1e-4 (s)"] / 1.0
-    target = measured[1]
-    assert target.rows[0][:3] == ["lm", 1000.0, row["to 1e-4 (s)"]]
+    _, curve = _row(table, "lm")
+    target = dict(zip(measured[1].columns, measured[1].rows[0]))
+    assert target["solver"] == "lm" and target["to 1e-4 (s)"] == row["to 1e-4 (s)"]
+    assert target["hard render (ms)"] == target["prepare (ms)"] == 1000.0
+    assert target["first step (s)"] == curve["seconds"][0] == 1.0
+    assert target["renders"] == row["to 1e-4 / render"]
+    assert target["renders after the first step"] == row["to 1e-4 (s)"] - 1.0
 
 
 def test_lm_reaches_1e4_on_the_noise_free_case(measured):

@@ -78,6 +78,7 @@ def _timed_fit(start, target, truth, layout, x_true, solver):
     curve = {"solver": solver, "seconds": [s - t0 for s in stamps] + [t1 - t0],
              "errors": errors + [scene_error(res.scene, truth, layout)],
              "losses": [h["residual"] for h in res.history], "steps": res.iterations,
+             "result": res.result,
              "thetas": [h["theta"] for h in res.history] + [np.asarray(res.theta)],
              "scene": res.scene}
     return curve, res
@@ -96,7 +97,19 @@ def _timed_adam(start, target, truth, layout, x_true, lr, steps):
             "errors": errors + [scene_error(res.scene, truth, layout)],
             "losses": [h["loss"] for h in res.history] + [res.final_loss],
             "thetas": [h["theta"] for h in res.history] + [res.theta],
+            "result": "reached 1e-4" if res.steps < steps else "max_steps_reached",
             "steps": res.steps, "scene": res.scene}, res
+
+
+def _prepare(start, target):
+    """What every fit does before solving: check the inputs and build the problem (one
+    rasterization and the per-pixel cache); returns an array of it to block on."""
+    import fitting
+    from fitting.bench import FREE
+
+    scenes, targets, sqrt_w = fitting.check_inputs(start, target, None, None, "lm", 1, 0)
+    problem = fitting.build_problem(scenes, targets, fitting.make_layout(FREE, scenes), sqrt_w)
+    return problem.views[0].points
 
 
 def _adam_score(curve: dict):
@@ -119,8 +132,6 @@ def _cell(curve: dict, threshold: float, floor: float | None):
 def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
             adam_steps=2000, warm=3, render_repeats=5) -> list[Table]:
     """The family's tables for the given cases (run() picks them for quick and full)."""
-    import jax
-
     import diffphong
     import fitting
     from fitting.bench import FREE, benchmark_problem, relative_errors
@@ -128,7 +139,7 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
     table = FittingTable(
         "fitting", "Fitting: time to a parameter error, per solver",
         ["size", "noise sigma", "solver", "to 1e-2 (s)", "to 1e-3 (s)", "to 1e-4 (s)", "steps",
-         "final max rel. error", "floor", "to 1e-3 of LM optimum (s)", "compile (s)",
+         "result", "final max rel. error", "floor", "to 1e-3 of LM optimum (s)", "compile (s)",
          "render (ms)", "to 1e-4 / render"])
     target_rows = []
     adam_notes = []
@@ -139,12 +150,10 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
             if render_s is None:
                 render_s = time_call(lambda truth=truth: diffphong.render(truth),
                                      repeats=render_repeats)["median"]
-            # compile the rasterizer and the per-pixel cache of this size beforehand, so
-            # that "compile" is the solver's own
-            scenes, targets, sqrt_w = fitting.check_inputs(start, target, None, None, "lm", 1, 0)
-            jax.block_until_ready(fitting.build_problem(scenes, targets,
-                                                        fitting.make_layout(FREE, scenes),
-                                                        sqrt_w).views[0].points)
+            # compiles the rasterizer and the per-pixel cache of this size, so that
+            # "compile" is the solver's own; then the median of the preparation alone
+            prepare_s = time_call(lambda start=start, target=target: _prepare(start, target),
+                                  repeats=render_repeats)["median"]
             curves, compiles = [], []
             for solver in solvers:
                 cold = fitting.fit(start, target, FREE, solver=solver, max_steps=MAX_STEPS)
@@ -185,12 +194,14 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
                     t = first_time({"seconds": curve["seconds"], "errors": to_opt}, 1e-3)
                     to_optimum = "not reached" if t is None else t
                 table.add(size, noise, name, *[_cell(curve, thr, floor) for thr in THRESHOLDS],
-                          curve["steps"], curve["errors"][-1], floor, to_optimum, compile_s,
+                          curve["steps"], curve["result"], curve["errors"][-1], floor,
+                          to_optimum, compile_s,
                           1e3 * render_s, ratio)
                 table.curves.append(dict(curve, size=size, noise=noise, truth=truth,
                                          floor=floor, render_seconds=render_s))
                 if not noise:
-                    target_rows.append((size, name, 1e3 * render_s, t4, ratio, curve))
+                    target_rows.append((size, name, 1e3 * render_s, 1e3 * prepare_s, t4, ratio,
+                                        curve))
     table.notes += [
         ("scene: fitting.bench (icosphere, 5,120 faces; 11 free numbers: diffuse and specular "
         "triples, shininess, attenuation_k, light position; each started 30-45% away); error: "
@@ -226,16 +237,24 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
         big = max(r[0] for r in target_rows)
         target = Table("fitting_target",
                        f"Fitting target: time to 1e-4 against hard renders, {big}x{big}, noise-free",
-                       ["solver", "hard render (ms)", "to 1e-4 (s)", "renders", "target",
+                       ["solver", "hard render (ms)", "prepare (ms)", "first step (s)",
+                        "to 1e-4 (s)", "renders", "renders after the first step", "target",
                         "met"])
-        for size, name, render_ms, t4, ratio, curve in target_rows:
+        for size, name, render_ms, prepare_ms, t4, ratio, curve in target_rows:
             if size != big:
                 continue
-            target.add(name, render_ms, "not reached" if t4 is None else t4, ratio,
+            first = curve["seconds"][0]
+            target.add(name, render_ms, prepare_ms, first, "not reached" if t4 is None else t4,
+                       ratio, None if t4 is None else (t4 - first) / (1e-3 * render_ms),
                        TARGET_RENDERS, None if ratio is None else ratio <= TARGET_RENDERS)
         target.notes.append(
             f"renders = (time to 1e-4) / (median hard render of the same scene), both measured "
-            f"in this run; the issue's target: at most {TARGET_RENDERS:g} at 256x256"
+            "in this run; prepare: check_inputs + build_problem (one rasterization and the "
+            "per-pixel cache, median, measured apart), part of every fit; first step: from the "
+            "call of the fit to the first step's stamp (preparation, the linear start of the "
+            "coefficients, the first residual and Jacobian); renders after the first step: "
+            "(to 1e-4 - first step) / render, the iterations' share; the issue's target: at "
+            f"most {TARGET_RENDERS:g} at 256x256"
             + ("" if big == 256 else f" (this run's largest size is {big}x{big})"))
         tables.append(target)
     return tables
