@@ -5,13 +5,22 @@ mode, projection, free parameters) are fitted together by the fitter's own pure 
 (`fitting.solve.solve_problem` over `fitting.objective.Problem`). Each problem is
 rasterized once here; the solver only re-shades its cached points or fragments.
 
+Preparation is batched where the problems allow it: for hard-mode per-pixel Phong problems
+(the fitter's cached-points case) every group of problems with one scene structure and mesh
+size is rasterized and cached in one compiled, vmapped call (the capacities of the binning
+stage are grown until no problem of the group overflows, so no face is dropped silently), and
+the drawn pixels are gathered in NumPy for the whole group at once. Other problems are
+built one by one (`objective.build_problem`). The "lm" solver runs a lean Levenberg-Marquardt
+(`lm_solve`): optimistix's LM step for step, whose loop carries J^T J and J^T r instead of
+the Jacobian. The report is one batched NumPy pass (`uncertainty.analyse_batch`).
+
 Problems that differ in image size, mesh size or drawn-pixel count are padded to the largest:
 padded pixels have weight 0 and padded faces are never referenced by a fragment, so padding
 changes no residual and no answer. Meshes leave the per-problem scenes (their geometry is in
 the cached views), so scenes of different meshes share one pytree structure.
 
-The problem axis is split over a 1-D device mesh (axis ``"problems"``) with `jax.shard_map`:
-each device runs its own solver loop over its share (a vmapped while-loop runs until the
+The problem axis is split over a 1-D device mesh (axis ``"problems"``); with "lm",
+`jax.shard_map` gives each device its own solver loop over its share (a vmapped while-loop runs until the
 slowest problem of that device stops; finished problems are frozen), with no communication
 between devices. N is padded to a multiple of the device count, and with `batch_size` every
 chunk to the same size, by repeating a real problem whose results are dropped: one compiled
@@ -23,28 +32,63 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffphong.errors import DiffphongError
-from diffphong.raster import Fragments
-from diffphong.scene import Mesh as SceneMesh, Scene, SceneObject, StaticArray
-from diffphong.shading import Geometry
+from diffphong.raster import (
+    Capacities,
+    Fragments,
+    RasterStats,
+    capacities_for,
+    default_capacities,
+)
+from diffphong.render import (
+    _CAPACITY_CACHE,
+    _capacity_key,
+    _crosses_near_or_far,
+    _rasterize_impl,
+    canonicalize,
+)
+from diffphong.scene import Mesh as SceneMesh
+from diffphong.scene import Scene, SceneObject, StaticArray
+from diffphong.shading import Geometry, scene_geometry
 
 from .fitter import check_inputs, result_message
-from .objective import Problem, View, build_problem, cost
-from .params import Layout, apply, constrained, grouped, make_layout, to_theta
+from .objective import (
+    Problem,
+    View,
+    _pixel_arrays,
+    build_problem,
+    cost,
+    jacobian,
+    residuals,
+)
+from .params import Layout, accessor, apply, constrained, grouped, make_layout, to_theta
 from .result import FitResult, grouped_errors
-from .solve import SOLVERS, SolverConfig, result_name, solve_problem
-from .uncertainty import TOLERANCE, analyse, residuals_and_jacobian
+from .solve import (
+    FLOOR_STALL_STEPS,
+    SOLVERS,
+    STALL_STEPS,
+    TRUST_HIGH_CUTOFF,
+    SolverConfig,
+    _floor,
+    linear_init,
+    result_name,
+    solve_problem,
+)
+from .uncertainty import TOLERANCE, analyse_batch, length_scales, residuals_and_jacobian
 
-__all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch", "padded_to",
-           "prepare_problems", "problem_mesh", "solve_prepared"]
+__all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch", "lm_solve",
+           "padded_to", "prepare_problems", "problem_mesh", "solve_prepared"]
 
 AXIS = "problems"
 
@@ -71,7 +115,7 @@ class Shapes(NamedTuple):
     vertices: int
     faces: int
 
-    def union(self, other: "Shapes") -> "Shapes":
+    def union(self, other: Shapes) -> Shapes:
         return Shapes(*(max(a, b) for a, b in zip(self, other)))
 
 
@@ -86,22 +130,32 @@ def _shapes_of(problem: Problem) -> Shapes:
 
 
 def _pad(x, shape, value=0):
+    """`x` padded at the end of each axis to `shape` (a leading batch axis is kept when
+    `shape` has one axis fewer than `x`)."""
     x = np.asarray(x)
+    shape = tuple(x.shape[:x.ndim - len(shape)]) + tuple(shape)
+    if shape == x.shape:
+        return x
     return np.pad(x, [(0, n - m) for n, m in zip(shape, x.shape)], constant_values=value)
 
 
-def _without_meshes(scene: Scene, shapes: Shapes) -> Scene:
-    """`scene` with one-vertex placeholder meshes and the padded image size: the parts a
-    cached view's residual reads (materials, lights, k, camera, background) are unchanged."""
-    dtype = np.asarray(scene.objects[0].mesh.vertices).dtype
-    mesh = SceneMesh(vertices=np.zeros((1, 3), dtype), normals=None,
+def _placeholder_mesh(dtype, batch: tuple = ()) -> SceneMesh:
+    return SceneMesh(vertices=np.zeros(batch + (1, 3), dtype), normals=None,
                      faces=StaticArray(np.zeros((1, 3), np.int32)))
-    objects = tuple(SceneObject(mesh=mesh, material=o.material) for o in scene.objects)
-    scene = dataclasses.replace(scene, objects=objects, width=shapes.width, height=shapes.height)
-    return jax.device_get(scene)  # one transfer for every leaf
+
+
+def _without_meshes(scene: Scene, shapes: Shapes, batch: tuple = ()) -> Scene:
+    """`scene` (stacked: leaves with leading axes `batch`) with one-vertex placeholder
+    meshes and the padded image size: the parts a cached view's residual reads (materials,
+    lights, k, camera, background) are unchanged."""
+    dtype = np.asarray(scene.objects[0].mesh.vertices).dtype
+    objects = tuple(SceneObject(mesh=_placeholder_mesh(dtype, batch), material=o.material)
+                    for o in scene.objects)
+    return dataclasses.replace(scene, objects=objects, width=shapes.width, height=shapes.height)
 
 
 def _padded_view(view: View, s: Shapes) -> View:
+    """`view` (one problem's, or stacked) padded to the shapes `s`."""
     if view.kind == "pixels":
         n = s.pixels
         return View(target=_pad(view.target, (n, 3)), sqrt_weight=_pad(view.sqrt_weight, (n, 3)),
@@ -126,18 +180,30 @@ def _padded_view(view: View, s: Shapes) -> View:
 
 
 def _padded(problem: Problem, shapes: Shapes) -> Problem:
-    return Problem(scenes=tuple(_without_meshes(s, shapes) for s in problem.scenes),
+    return Problem(scenes=tuple(jax.device_get(_without_meshes(s, shapes)) for s in problem.scenes),
                    views=tuple(_padded_view(v, shapes) for v in problem.views),
                    layout=problem.layout)
 
 
-def _stack(problems: Sequence[Problem]):
+def _padded_stack(problems: Problem, shapes: Shapes) -> Problem:
+    """A stacked problem (leading axis N) padded to `shapes`."""
+    scenes = tuple(dataclasses.replace(s, width=shapes.width, height=shapes.height)
+                   for s in problems.scenes)
+    return Problem(scenes=scenes, views=tuple(_padded_view(v, shapes) for v in problems.views),
+                   layout=problems.layout)
+
+
+def _check_structures(problems: Sequence[Problem]):
     first = jax.tree_util.tree_structure(problems[0])
     for i, p in enumerate(problems[1:], 1):
         if jax.tree_util.tree_structure(p) != first:
             raise DiffphongError(f"problem {i}: its scene structure differs from problem 0's "
                                  f"({_difference(problems[0].scenes[0], p.scenes[0])}); a "
                                  "batch needs one structure")
+
+
+def _stack(problems: Sequence[Problem]):
+    _check_structures(problems)
     return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *problems)
 
 
@@ -159,33 +225,160 @@ def _difference(a: Scene, b: Scene) -> str:
 
 class Prepared(NamedTuple):
     """Problems ready for `solve_prepared`: `problems` and `theta0` padded and stacked (host
-    arrays, leading axis N); per problem its unpadded `originals` (for the report), the
-    `scenes` given, the entries of the padded residual vector that are real (`rows`), and
-    `counts` (pixel values with non-zero weight)."""
+    arrays, leading axis N) to `shapes`; per problem the `scenes` given, its own entries of
+    the padded residual vector (`rows`: a slice or indices), and `counts` (pixel values with
+    non-zero weight)."""
     problems: Problem
     theta0: np.ndarray
     layout: Layout
     shapes: Shapes
-    originals: list
     scenes: list
     rows: list
     counts: list
 
 
-def _real_rows(problem: Problem, shapes: Shapes) -> np.ndarray:
-    """Indices of the unpadded problem's residuals in the padded residual vector."""
+def _real_rows(problem: Problem, shapes: Shapes):
+    """Where the unpadded problem's residuals are in the padded residual vector."""
     view, scene = problem.views[0], problem.scenes[0]
     if view.kind == "pixels":
-        return np.arange(3 * int(view.target.shape[0]))
+        return slice(0, 3 * int(view.target.shape[0]))
     grid = np.arange(shapes.height * shapes.width * 3).reshape(shapes.height, shapes.width, 3)
     return grid[:scene.height, :scene.width].reshape(-1)
+
+
+def _stack_scenes(scenes: Sequence[Scene]) -> Scene:
+    """Scenes of one pytree structure as one scene of stacked NumPy leaves."""
+    flat = [jax.tree_util.tree_flatten(s) for s in scenes]
+    treedef = flat[0][1]
+    columns = zip(*(leaves for leaves, _ in flat))
+    return jax.tree_util.tree_unflatten(treedef, [np.stack([np.asarray(x) for x in col])
+                                                  for col in columns])
+
+
+def _group_key(scene: Scene):
+    leaves, treedef = jax.tree_util.tree_flatten(scene)
+    return treedef, tuple(np.shape(x) for x in leaves)
+
+
+@eqx.filter_jit
+def _raster_pixels(scenes: Scene, caps: Capacities):
+    """Per problem of a stacked group (one compiled call): the first fragment's validity,
+    world point, unit normal, view direction and object index per pixel, and what the
+    binning stage needed."""
+    def one(scene):
+        fragments, stats = _rasterize_impl(scene, scene_geometry(scene), caps)
+        points, normals, view_dirs, obj = _pixel_arrays(scene, fragments)
+        return (fragments.valid[..., 0], points, normals, view_dirs, obj,
+                stats.pairs_needed, stats.per_tile_needed, jnp.asarray(stats.crossing))
+    return jax.vmap(one)(scenes)
+
+
+_CAPACITIES: dict = {}
+
+
+def _rasterize_group(scenes: Sequence[Scene]):
+    """`_raster_pixels` of a group of scenes of one structure and mesh size, with capacities
+    grown (as `diffphong.render` does for one scene) until no problem's binning overflows."""
+    first = canonicalize(scenes[0])
+    key = _capacity_key(first)
+    caps = _CAPACITIES.get(key) or _CAPACITY_CACHE.get(key)
+    if caps is None:
+        clip = _crosses_near_or_far(first)
+        caps = default_capacities((3 if clip else 1) * first.num_faces, 1, clip)
+    stacked = _stack_scenes(scenes)
+    while True:
+        out = jax.device_get(_raster_pixels(stacked, caps))
+        needed = RasterStats(int(np.max(out[5])), int(np.max(out[6])), int(np.max(out[7])))
+        if not bool(needed.overflow(caps)):
+            _CAPACITIES[key] = caps
+            return stacked, out[:5]
+        caps = capacities_for(needed, caps, 1)
+
+
+def _gather(take, real, x, fill=0):
+    """Rows `take` (N, n) of each problem's pixels of x (N, H, W, ...); `fill` where not `real`."""
+    x = x.reshape((x.shape[0], -1) + x.shape[3:])
+    extra = (1,) * (x.ndim - 2)
+    got = np.take_along_axis(x, take.reshape(take.shape + extra), axis=1)
+    return np.where(real.reshape(real.shape + extra), got, fill)
+
+
+def _pixel_views(groups, targets, sqrt_ws, pixels: int):
+    """The stacked "pixels" views of every problem (leading axis N, in problem order) with
+    `pixels` rows each, and per problem its drawn pixels with weight. What
+    `objective._pixel_view` does for one problem, for each group of problems at once."""
+    parts, order, counts = [], [], []
+    for indices, scenes, (valid, points, normals, view_dirs, obj) in groups:
+        target = np.stack([targets[i] for i in indices])
+        sqrt_w = np.stack([sqrt_ws[i] for i in indices])
+        dtype = points.dtype
+        keep = (valid & np.any(sqrt_w > 0, axis=-1)).reshape(len(indices), -1)
+        count = keep.sum(axis=1)
+        # each problem's drawn pixels in row-major order (as np.nonzero), then the others
+        take = np.argsort(~keep, axis=1, kind="stable")[:, :pixels]
+        real = np.arange(pixels)[None, :] < count[:, None]
+
+        background = np.stack([np.asarray(s.background, np.float64) for s in scenes])
+        bg = (background[:, None, None, :] - target) * sqrt_w
+        bg = np.sum(np.where(~valid[..., None], bg, 0.0) ** 2, axis=(1, 2, 3))
+        parts.append(View(target=_gather(take, real, target).astype(dtype), sqrt_weight=_gather(take, real, sqrt_w).astype(dtype),
+                          background=bg.astype(dtype), points=_gather(take, real, points),
+                          normals=_gather(take, real, normals), view_dirs=_gather(take, real, view_dirs),
+                          object_index=_gather(take, real, obj), kind="pixels"))
+        order.extend(indices)
+        counts.extend(count.tolist())
+    view = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+    back = np.argsort(np.asarray(order))
+    return jax.tree_util.tree_map(lambda x: x[back], view), np.asarray(counts)[back]
+
+
+def _batchable(scenes: Sequence[Scene], layout: Layout) -> bool:
+    """Whether every problem caches per-pixel points (hard mode, per-pixel Phong, camera
+    fixed): then preparation is batched per group of problems of one structure."""
+    return not any(u.kind == "camera" for u in layout.units) and all(
+        s.raster.mode == "hard" and s.shading == "phong" for s in scenes)
+
+
+def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | None) -> tuple:
+    groups: dict = {}
+    for i, s in enumerate(scenes):
+        groups.setdefault(_group_key(s), []).append(i)
+    rastered = []
+    for indices in groups.values():
+        group = [scenes[i] for i in indices]
+        stacked, arrays = _rasterize_group(group)
+        rastered.append((indices, group, arrays, stacked))
+    counts = []
+    for indices, _, (valid, *_), _ in rastered:
+        keep = valid & np.stack([np.any(sqrt_ws[i] > 0, axis=-1) for i in indices])
+        counts.extend(zip(indices, keep.reshape(len(indices), -1).sum(axis=1).tolist()))
+    for i, c in sorted(counts):
+        if 3 * c <= layout.size:
+            raise DiffphongError(f"{names[i]}: the targets have {3 * c} weighted pixel values on "
+                                 f"the objects, not more than the {layout.size} free numbers: "
+                                 "nothing to fit (is the mask empty, or the object outside the "
+                                 "image?)")
+    common = Shapes(max(s.height for s in scenes), max(s.width for s in scenes),
+                    max(c for _, c in counts), 0, 0)
+    common = common if shapes is None else common.union(shapes)
+    view, pixels = _pixel_views([(ix, g, a) for ix, g, a, _ in rastered], targets, sqrt_ws,
+                                common.pixels)
+    placeholders = [_without_meshes(st, common, (len(ix),)) for ix, _, _, st in rastered]
+    _check_structures([Problem((p,), (), layout) for p in
+                       [jax.tree_util.tree_map(lambda x: x[0], q) for q in placeholders]])
+    order = np.argsort(np.asarray([i for ix, *_ in rastered for i in ix]))
+    scene = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[order], *placeholders)
+    problems = Problem(scenes=(scene,), views=(view,), layout=layout)
+    rows = [slice(0, 3 * int(c)) for c in pixels]
+    return problems, common, rows
 
 
 def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=None,
                      weights=None, shapes: Shapes | None = None,
                      names: Sequence[str] | None = None,
                      progress: Callable[[int], None] | None = None) -> Prepared:
-    """Validates (as `fitting.fit` does), rasterizes and caches each problem, pads all to
+    """Validates (as `fitting.fit` does), rasterizes and caches every problem (batched per
+    group of one structure where they cache per-pixel points, else one by one), pads all to
     common shapes (at least `shapes`: a distributed run passes the union over processes) and
     stacks them. Raises DiffphongError naming the problem (`names[i]`) on bad input."""
     n = len(scenes)
@@ -197,7 +390,7 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
             raise DiffphongError(f"fit_batch: {len(given)} {what} for {n} scenes")
     names = list(names) if names is not None else [f"problem {i}" for i in range(n)]
     layout = None
-    built, theta0, counts = [], [], []
+    checked_targets, sqrt_ws, theta0, counts = [], [], [], []
     for i, (scene, target) in enumerate(zip(scenes, targets)):
         try:
             _, checked, sqrt_w = check_inputs([scene], [target], None if masks is None else
@@ -212,31 +405,131 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
             raise DiffphongError(f"{names[i]}: the free parameters {','.join(layout.groups)} "
                                  f"mean other leaves than in {names[0]} (other numbers of "
                                  "objects or lights); a batch needs one structure")
-        built.append(build_problem([scene], checked, layout, sqrt_w))
+        checked_targets.append(checked[0])
+        sqrt_ws.append(sqrt_w[0])
         theta0.append(np.asarray(to_theta(layout, scene)))
         counts.append(int(np.count_nonzero(sqrt_w[0])))
+    if _batchable(scenes, layout):
+        problems, common, rows = _prepare_batched(scenes, checked_targets, sqrt_ws, layout,
+                                                  names, shapes)
         if progress is not None:
-            progress(1)
-    empty = Prepared(None, np.stack(theta0), layout, None, built, list(scenes), [], counts)
-    return padded_to(empty, shapes)
+            progress(n)
+    else:
+        built = []
+        for scene, target, sqrt_w in zip(scenes, checked_targets, sqrt_ws):
+            built.append(build_problem([scene], [target], layout, [sqrt_w]))
+            if progress is not None:
+                progress(1)
+        common = _shapes_of(built[0]) if shapes is None else shapes
+        for p in built:
+            common = common.union(_shapes_of(p))
+        problems = _stack([_padded(p, common) for p in built])
+        rows = [_real_rows(p, common) for p in built]
+    return Prepared(problems, np.stack(theta0), layout, common, list(scenes), rows, counts)
 
 
 def padded_to(prepared: Prepared, shapes: Shapes | None = None) -> Prepared:
-    """`prepared` padded to the union of its problems' shapes and `shapes` (a distributed run
-    passes the union over every process, so that all processes stack equal shapes)."""
-    common = _shapes_of(prepared.originals[0]) if shapes is None else shapes
-    for p in prepared.originals:
-        common = common.union(_shapes_of(p))
-    stacked = _stack([_padded(p, common) for p in prepared.originals])
-    return prepared._replace(problems=stacked, shapes=common,
-                             rows=[_real_rows(p, common) for p in prepared.originals])
+    """`prepared` padded to the union of its shapes and `shapes` (a distributed run passes
+    the union over every process, so that all processes stack equal shapes)."""
+    common = prepared.shapes if shapes is None else prepared.shapes.union(shapes)
+    if common == prepared.shapes:
+        return prepared
+    old = prepared.shapes
+    rows = []
+    for r in prepared.rows:
+        if isinstance(r, slice):
+            rows.append(r)
+        else:  # image rows: (row, column, channel) of the old grid, placed in the new one
+            y, rest = np.divmod(r, old.width * 3)
+            rows.append(y * common.width * 3 + rest)
+    return prepared._replace(problems=_padded_stack(prepared.problems, common), shapes=common,
+                             rows=rows)
 
 
 # ----------------------------------------------------------------------------- solving
 
+#: optimistix's ClassicalTrustRegion constants other than the high cutoff (solve.make_solver)
+_LOW_CUTOFF, _HIGH_CONSTANT, _LOW_CONSTANT = 0.01, 3.5, 0.25
+_SUCCESSFUL = int(optx.RESULTS.successful._value)
+_MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
+_NONFINITE = int(optx.RESULTS.nonfinite._value)
+
+
+def _lm_core(problem: Problem, theta0, config: SolverConfig):
+    """Levenberg-Marquardt as `solve.make_solver(config)` composes it in optimistix (damped
+    Newton steps with lambda = 1/step size through the normal equations and Cholesky,
+    ClassicalTrustRegion with high cutoff TRUST_HIGH_CUTOFF, Cauchy termination in the max
+    norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order:
+    in float64 it takes the same steps to the same point. Its loop carries the residuals,
+    J^T J and J^T r of the accepted point, not the Jacobian, which under vmap is what the
+    batch's loop would otherwise copy and select every step."""
+    dtype = theta0.dtype
+    finfo = jnp.finfo(dtype)
+    eps = float(finfo.eps)
+    rtol, atol = max(config.rtol, 30 * eps), max(config.atol, 10 * eps)
+    floor = _floor(problem, dtype)
+    p = theta0.shape[0]
+
+    def stopped(s):
+        at_floor = jnp.sum(s["r"] ** 2) <= floor
+        return s["terminate"] | (s["since"] >= STALL_STEPS) | \
+            ((s["since"] >= FLOOR_STALL_STEPS) & at_floor)
+
+    def running(s):
+        return ~stopped(s) & (s["result"] == _SUCCESSFUL) & (s["steps"] < config.max_steps)
+
+    def step(s):
+        r_eval = residuals(s["y_eval"], problem)
+        jac = jacobian(s["y_eval"], problem)
+        jtj_eval, jtr_eval = jac.T @ jac, jac.T @ r_eval
+        d = s["y_eval"] - s["y"]
+        predicted = d @ s["jtr"] + 0.5 * d @ (s["jtj"] @ d)
+        change = 0.5 * jnp.sum(r_eval ** 2) - 0.5 * jnp.sum(s["r"] ** 2)
+        accept = (change <= _LOW_CUTOFF * predicted) | s["first"]
+        good = (change < TRUST_HIGH_CUTOFF * predicted) & (predicted < 0) & ~s["first"]
+        size = jnp.where(accept, jnp.where(good, _HIGH_CONSTANT, 1.0), _LOW_CONSTANT) * s["size"]
+        converged = (jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(s["y_eval"]))) < 1) & \
+            (jnp.max(jnp.abs(r_eval - s["r"]) / (atol + rtol * jnp.abs(r_eval))) < 1)
+        y = jnp.where(accept, s["y_eval"], s["y"])
+        jtj = jnp.where(accept, jtj_eval, s["jtj"])
+        jtr = jnp.where(accept, jtr_eval, s["jtr"])
+        positive = size > eps
+        damping = jnp.where(positive, 1 / jnp.where(positive, size, 1), finfo.max)
+        delta = jax.scipy.linalg.cho_solve(
+            jax.scipy.linalg.cho_factor(jtj + damping * jnp.eye(p, dtype=dtype)), jtr)
+        return {"y": y, "y_eval": y - delta, "r": jnp.where(accept, r_eval, s["r"]),
+                "jtj": jtj, "jtr": jtr, "size": size.astype(dtype), "first": jnp.asarray(False),
+                "terminate": accept & converged, "since": jnp.where(accept, 0, s["since"] + 1),
+                "steps": s["steps"] + 1,
+                "result": jnp.where(jnp.all(jnp.isfinite(y)), _SUCCESSFUL, _NONFINITE)}
+
+    start = {"y": theta0, "y_eval": theta0, "r": jnp.zeros(problem.num_residuals, dtype),
+             "jtj": jnp.zeros((p, p), dtype), "jtr": jnp.zeros(p, dtype),
+             "size": jnp.asarray(1.0, dtype), "first": jnp.asarray(True),
+             "terminate": jnp.asarray(False), "since": jnp.asarray(0), "steps": jnp.asarray(0),
+             "result": jnp.asarray(_SUCCESSFUL)}
+    s = jax.lax.while_loop(running, step, start)
+    code = jnp.where((s["result"] == _SUCCESSFUL) & ~stopped(s), _MAX_STEPS, s["result"])
+    return s["y"], s["steps"], code
+
+
+def lm_solve(problem: Problem, theta0, config: SolverConfig):
+    """`solve.solve_problem` for config.solver "lm", with the lean loop `_lm_core` in place
+    of optimistix's: the same (theta, stats). Pure; vmap it over problems."""
+    if config.linear_init:
+        theta0 = linear_init(problem, theta0)
+    theta, steps, code = _lm_core(problem, theta0, config)
+    final_cost = cost(theta, problem)
+    finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
+    code = jnp.where(finite, code, _NONFINITE)
+    theta = jnp.where(finite, theta, theta0)
+    return theta, {"steps": steps, "result": code,
+                   "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
+
 
 def _solve_one(problem: Problem, theta0, config: SolverConfig):
-    theta, stats = solve_problem(problem, theta0, config)
+    solve = lm_solve if config.solver == "lm" else solve_problem
+    theta, stats = solve(problem, theta0, config)
     r, jac = residuals_and_jacobian(problem, theta)
     return {"theta": theta, "steps": stats["steps"], "result": stats["result"],
             "cost": stats["cost"], "start_cost": cost(theta0, problem), "r": r, "jac": jac}
@@ -257,12 +550,17 @@ def _compiled(mesh: Mesh, config: SolverConfig, problems, theta0):
         return _COMPILED[key], 0.0
     start = time.perf_counter()
     sharding = NamedSharding(mesh, P(AXIS))
-    # jit with the problem axis sharded: XLA's SPMD partitioner splits every batched
-    # operation over the devices (the vmapped while-loop's "any problem still running"
-    # is the only cross-device reduction). `jax.shard_map` would avoid even that, but
-    # lineax's structure check fails under it (jax 0.10.1, lineax 0.1).
-    fn = jax.jit(lambda p, t: _per_device(p, t, config), in_shardings=(sharding, sharding),
-                 out_shardings=sharding)
+    body = lambda p, t: _per_device(p, t, config)
+    if config.solver == "lm":
+        # each device solves its own block in its own loop (`jax.shard_map`): no
+        # communication between devices at all, and each stops with its own slowest problem
+        body = jax.shard_map(body, mesh=mesh, in_specs=P(AXIS), out_specs=P(AXIS),
+                             check_vma=False)
+    # else jit with the problem axis sharded: XLA's SPMD partitioner splits every batched
+    # operation over the devices (the vmapped while-loop's "any problem still running" is
+    # the only cross-device reduction); lineax's structure check fails under shard_map
+    # (jax 0.10.1, lineax 0.1), which optimistix's solvers use
+    fn = jax.jit(body, in_shardings=(sharding, sharding), out_shardings=sharding)
     compiled = fn.lower(problems, theta0).compile()
     _COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
@@ -317,7 +615,7 @@ def solve_prepared(prepared: Prepared, config: SolverConfig, mesh: Mesh, *,
         compile_seconds += seconds
         out = local(fn(*args))
         real = max(0, min(size, n - start))
-        outputs.append(jax.tree_util.tree_map(lambda x: x[:real], out))
+        outputs.append(jax.tree_util.tree_map(lambda x, k=real: x[:k], out))
         if progress is not None and real:
             progress(real)
     merged = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outputs)
@@ -327,26 +625,90 @@ def solve_prepared(prepared: Prepared, config: SolverConfig, mesh: Mesh, *,
 # ----------------------------------------------------------------------------- results
 
 
+class _Marker:
+    """A placeholder leaf (finds where a layout's units sit in a scene's flat leaves)."""
+    def __init__(self, index: int):
+        self.index = index
+
+
+_SLOTS: dict = {}
+
+
+def _applier(layout: Layout, scene: Scene):
+    """`params.apply(layout, theta, s)` for scenes `s` of `scene`'s structure, as a leaf
+    substitution: the positions of the units in the flat leaves are found once."""
+    treedef = jax.tree_util.tree_structure(scene)
+    key = (layout, treedef)
+    if key not in _SLOTS:
+        marked = eqx.tree_at(lambda s: [accessor(u)(s) for u in layout.units], scene,
+                             [_Marker(k) for k in range(len(layout.units))])
+        leaves = jax.tree_util.tree_leaves(marked, is_leaf=lambda x: isinstance(x, _Marker))
+        _SLOTS[key] = [(j, leaf.index) for j, leaf in enumerate(leaves) if isinstance(leaf, _Marker)]
+    slots = _SLOTS[key]
+
+    def put(thetas: np.ndarray, xs: np.ndarray, scenes: Sequence[Scene]) -> list[Scene]:
+        """The scenes with their free leaves set from the rows of thetas (xs: their
+        constrained values)."""
+        flat = [jax.tree_util.tree_flatten(s) for s in scenes]
+        values = []
+        for x, (leaves, own) in zip(xs, flat):
+            values.append([] if own != treedef else
+                          [x[layout.units[k].offset:layout.units[k].offset + layout.units[k].size]
+                           .reshape(layout.units[k].shape).astype(np.asarray(leaves[j]).dtype)
+                           for j, k in slots])
+        values = jax.device_put(values)  # one transfer for every problem's values
+        out = []
+        for theta, s, (leaves, own), vals in zip(thetas, scenes, flat, values):
+            if own != treedef:
+                out.append(apply(layout, theta, s))
+                continue
+            for (j, _), v in zip(slots, vals):
+                leaves[j] = v
+            out.append(jax.tree_util.tree_unflatten(treedef, leaves))
+        return out
+    return put
+
+
+def _centres(scene: Scene) -> np.ndarray:
+    return np.mean(np.concatenate([np.asarray(o.mesh.vertices) for o in scene.objects]), 0)
+
+
 def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: float,
            compile_seconds: float, tol: float = TOLERANCE) -> list[FitResult]:
     """One FitResult per problem, as `fitting.fit` reports it (identifiability and standard
-    errors from `fitting.uncertainty.analyse` on the unpadded problem). `history` is empty
-    (a batch has no per-step log); wall and compile seconds are those of the whole batch."""
+    errors as `fitting.uncertainty.analyse` gives them, from `analyse_batch` over the whole
+    batch). `history` is empty (a batch has no per-step log); wall and compile seconds are
+    those of the whole batch."""
     layout = prepared.layout
+    n = prepared.theta0.shape[0]
+    thetas = np.asarray(out["theta"])
+    views = prepared.problems.views
+    models = np.concatenate([np.asarray(v.target * v.sqrt_weight).reshape(n, -1)
+                             for v in views], axis=1)
+    sizes = [r.stop - r.start if isinstance(r, slice) else r.size for r in prepared.rows]
+    if all(u.log for u in layout.units):
+        refs = np.zeros((n, 3))
+        centres = cameras = refs
+    else:
+        centres = np.stack([_centres(s) for s in prepared.scenes])
+        cameras = np.stack([np.asarray(s.camera.target) for s in prepared.scenes])
+    scales = length_scales(layout, thetas, centres, cameras)
+    infos = analyse_batch(layout, thetas, out["r"], out["jac"], models, sizes, scales, tol,
+                          prepared.rows)
+    x_all = np.asarray(constrained(layout, thetas.astype(np.float64)), np.float64)
+    fitted = _applier(layout, prepared.scenes[0])(thetas, x_all, prepared.scenes)
     results = []
-    for i, problem in enumerate(prepared.originals):
-        rows = prepared.rows[i]
-        theta = np.asarray(out["theta"][i])
-        info = analyse(problem, theta, tol, out["r"][i][rows], out["jac"][i][rows])
+    for i, info in enumerate(infos):
+        theta = thetas[i]
         flagged = info["flagged"]
         result = result_name(int(out["result"][i]))
         if result == "successful" and flagged.any():
             result = "unidentifiable"
         count = prepared.counts[i]
         c = float(out["cost"][i])
-        x = np.asarray(constrained(layout, theta), np.float64)
+        x = x_all[i]
         results.append(FitResult(
-            scene=apply(layout, jnp.asarray(theta), prepared.scenes[i]),
+            scene=fitted[i],
             values={g: np.asarray(v) for g, v in grouped(layout, x).items()},
             standard_errors=grouped_errors(layout, info["standard_errors"], flagged),
             iterations=int(out["steps"][i]),

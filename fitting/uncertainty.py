@@ -86,6 +86,54 @@ def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -
     sigma2 = float(r @ r) / max(n - p, 1)
     rel = jac_x * _length_scale(problem, layout, x)
     _, s, vt = np.linalg.svd(rel, full_matrices=False)
+    return _summary(layout, s, vt, norm, sigma2, jac_x.T @ jac_x, n, tol, jac_x)
+
+
+def analyse_batch(layout: Layout, thetas, r, jac, models, n_residuals, scales, tol: float = TOLERANCE,
+                  rows=None) -> list[dict]:
+    """`analyse` for B problems of one layout at once, from stacked arrays: thetas (B, P),
+    r (B, N) and jac (B, N, P) at the solutions and models (B, N) the weighted targets, where
+    rows beyond a problem's own residuals are zero (padding: they change no sum, product or
+    singular value); `n_residuals[i]` is problem i's own count, `scales` (B, P) the length
+    scales (`length_scales`). The array work (relative Jacobians, their SVDs, J^T J) is one
+    batched NumPy call each; only the flagging and the covariance (P x P) are per problem.
+    `rows[i]` (optional) picks problem i's own rows for the returned "jacobian"."""
+    thetas = np.asarray(thetas, np.float64)
+    jac = np.asarray(jac, np.float64)
+    r = np.asarray(r, np.float64)
+    jac_x = jac / np.asarray(dx_dtheta(layout, thetas), np.float64)[:, None, :]
+    p = jac.shape[-1]
+    model = np.asarray(models, np.float64) + r
+    norms = np.maximum(np.sqrt(np.einsum("bn,bn->b", model, model)), 1e-300)
+    n = np.asarray(n_residuals)
+    sigma2 = np.einsum("bn,bn->b", r, r) / np.maximum(n - p, 1)
+    _, s, vt = np.linalg.svd(jac_x * np.asarray(scales, np.float64)[:, None, :],
+                             full_matrices=False)
+    jtj = np.einsum("bnp,bnq->bpq", jac_x, jac_x)
+    return [_summary(layout, s[i], vt[i], float(norms[i]), float(sigma2[i]), jtj[i], int(n[i]), tol,
+                     jac_x[i] if rows is None else jac_x[i][rows[i]])
+            for i in range(jac.shape[0])]
+
+
+def length_scales(layout: Layout, thetas, centres, camera_targets) -> np.ndarray:
+    """`_length_scale` for stacked thetas (B, P): |x| for positive parameters, a position's
+    distance to `centres[i]` (the objects' vertex mean) or, for the camera,
+    `camera_targets[i]`; both (B, 3), needed only where a position is free."""
+    x = np.asarray(constrained(layout, np.asarray(thetas, np.float64)), np.float64)
+    scale = np.abs(x)
+    for u in layout.units:
+        if not u.log:
+            ref = np.asarray(camera_targets if u.kind == "camera" else centres, np.float64)
+            d = np.linalg.norm(x[:, u.offset:u.offset + u.size] - ref, axis=1)
+            scale[:, u.offset:u.offset + u.size] = np.maximum(d, 1e-12)[:, None]
+    return scale
+
+
+def _summary(layout: Layout, s, vt, norm: float, sigma2: float, jtj_x, n: int, tol: float,
+             jac_x) -> dict:
+    """The report from the relative Jacobian's singular values `s` and right vectors `vt`,
+    the weighted model's norm, sigma^2 and J^T J in the parameters' own units."""
+    p = jtj_x.shape[0]
     labels = layout.labels()
     entry_unit = [u.key for u in layout.units for _ in range(u.size)]
     groups: dict[tuple, list] = {}
@@ -106,8 +154,7 @@ def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -
     se = np.full(p, np.nan)
     cov = np.full((p, p), np.nan)
     if keep.any():
-        jk = jac_x[:, keep]
-        inv = np.linalg.pinv(jk.T @ jk)
+        inv = np.linalg.pinv(jtj_x[np.ix_(keep, keep)])
         cov[np.ix_(keep, keep)] = sigma2 * inv
         se[keep] = np.sqrt(np.maximum(np.diag(cov)[keep], 0.0))
     smin = float(s[-1]) if s.size else 0.0

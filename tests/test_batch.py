@@ -4,8 +4,9 @@ The sharded batch runs in a subprocess with 2 simulated CPU devices
 (XLA_FLAGS=--xla_force_host_platform_device_count=2): 5 problems of two meshes and two image
 sizes (so problems, images, meshes and drawn-pixel counts are all padded) give, in float64,
 the answers of `fitting.fit` on each problem alone, to rtol 1e-7 on the values (both
-converge to the same optimum; they differ only by rounding inside the solver), and the
-batch's outputs are split over both devices.
+converge to the same optimum; they differ only by rounding inside the solver), with noisy
+targets also the same standard errors (rtol 1e-6), and the batch's
+outputs are split over both devices.
 """
 
 from __future__ import annotations
@@ -50,6 +51,12 @@ SCRIPT = textwrap.dedent("""
     theta = fn(*args)["theta"]
     shards = sorted(theta.addressable_shards, key=lambda s: s.index[0].start)
     alone = [fit(s, t, free, linear_init=False) for s, t in zip(starts, targets)]
+    # noisy targets: the standard errors are then well above rounding (noise-free, sigma is
+    # ~1e-16 and the errors are rounding noise of the last steps, on both sides)
+    rng = np.random.default_rng(7)
+    noisy = [t + rng.normal(0.0, 1e-3, t.shape) for t in targets]
+    noisy_batch = batch.fit_batch(starts, noisy, free)
+    noisy_alone = [fit(s, t, free) for s, t in zip(starts, noisy)]
     out = {
         "devices": [str(d) for d in jax.devices()],
         "spec": str(theta.sharding.spec), "shape": list(theta.shape),
@@ -63,6 +70,12 @@ SCRIPT = textwrap.dedent("""
         "alone": [{k: np.asarray(v).tolist() for k, v in r.values.items()} for r in alone],
         "alone_se": [{k: np.asarray(v).tolist() for k, v in r.standard_errors.items()} for r in alone],
         "alone_result": [r.result for r in alone],
+        "noisy_batch": [{k: np.asarray(v).tolist() for k, v in r.values.items()} for r in noisy_batch],
+        "noisy_alone": [{k: np.asarray(v).tolist() for k, v in r.values.items()} for r in noisy_alone],
+        "noisy_batch_se": [{k: np.asarray(v).tolist() for k, v in r.standard_errors.items()}
+                           for r in noisy_batch],
+        "noisy_alone_se": [{k: np.asarray(v).tolist() for k, v in r.standard_errors.items()}
+                           for r in noisy_alone],
     }
     print("RESULT" + json.dumps(out))
 """)
@@ -105,14 +118,19 @@ def test_two_devices_split_the_batch_and_match_fitting_alone(tmp_path):
     # padded to the larger image and mesh
     assert out["shapes"][:2] == [24, 24]
     assert out["batch_result"] == out["alone_result"] == ["successful"] * 5
-    for b, a, be, ae, (diffuse, specular, shininess) in zip(
-            out["batch"], out["alone"], out["batch_se"], out["alone_se"], TRUTH):
+    for b, a, (diffuse, specular, shininess) in zip(out["batch"], out["alone"], TRUTH):
         for name in ("diffuse", "specular", "shininess"):
             np.testing.assert_allclose(b[name], a[name], rtol=1e-7)
-            np.testing.assert_allclose(be[name], ae[name], rtol=1e-4, atol=1e-14)
         np.testing.assert_allclose(b["diffuse"], diffuse, rtol=1e-6)
         np.testing.assert_allclose(b["specular"], specular, rtol=1e-6)
         np.testing.assert_allclose(b["shininess"], shininess, rtol=1e-6)
+    # with noise (1e-3): the same optimum and the same standard errors (delta method at it)
+    for b, a, be, ae in zip(out["noisy_batch"], out["noisy_alone"], out["noisy_batch_se"],
+                            out["noisy_alone_se"]):
+        for name in ("diffuse", "specular", "shininess"):
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-7)
+            assert np.all(np.asarray(ae[name]) > 1e-6)  # far above rounding
+            np.testing.assert_allclose(be[name], ae[name], rtol=1e-6)
 
 
 # ------------------------------------------------------------------------ bad input
