@@ -144,12 +144,10 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
     target_rows = []
     adam_notes = []
     for size in sizes:
-        render_s = None
         for noise in noises:
             truth, target, start, layout, x_true = benchmark_problem(size, noise)
-            if render_s is None:
-                render_s = time_call(lambda truth=truth: diffphong.render(truth),
-                                     repeats=render_repeats)["median"]
+            render = lambda truth=truth: diffphong.render(truth)
+            render_times = time_call(render, repeats=render_repeats)["times"]
             # compiles the rasterizer and the per-pixel cache of this size, so that
             # "compile" is the solver's own; then the median of the preparation alone
             prepare_s = time_call(lambda start=start, target=target: _prepare(start, target),
@@ -162,6 +160,9 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
                 runs.sort(key=lambda c: c["seconds"][-1])
                 curves.append(runs[len(runs) // 2])  # the median warm fit by its total time
                 compiles.append(cold.compile_seconds)
+            # the render is timed before and after the case's fits, against drifting load
+            render_times += time_call(render, repeats=render_repeats)["times"]
+            render_s = float(np.median(render_times))
             floor = x_opt = None
             lm = next((c for c in curves if c["solver"] == "lm"), None)
             if noise and lm is not None:
@@ -212,8 +213,9 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
         f"and BFGS: the median of {max(1, warm)} warm fits (by total time), max_steps "
         f"{MAX_STEPS}; 'steps' is the solver's iterations"),
         ("compile: JAX's trace and compile seconds of the cold fit (the rasterizer was compiled "
-        "before); render: diffphong.render of the truth scene (hard mode), median of "
-        f"{render_repeats} after a warm-up; to 1e-4 / render: the issue's target is at most "
+        "before); render: diffphong.render of the truth scene (hard mode), the median of "
+        f"{2 * render_repeats} timings of the case, half before and half after the solvers' "
+        "fits (each half after a warm-up), against drifting load; to 1e-4 / render: the issue's target is at most "
         f"{TARGET_RENDERS:g} at 256x256, noise-free"),
         (f"with noise (sigma {NOISE:g} on every pixel and channel of the target) the error "
         "against the truth floors at the estimator's statistical error: 'floor' is the LM "
@@ -221,7 +223,8 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
         "is the time until every free number is within 1e-3 relative of the LM optimum's "
         "(how fast each solver converges to the estimate itself)"),
         ("compile is 0 where the same shapes were compiled by an earlier case (the noisy "
-         "case reuses the noise-free case's programs)"),
+         "case reuses the noise-free case's programs); a noisy curve may pass below the floor "
+         "on its way (chance, not accuracy): such cells still read 'below floor'"),
     ]
     if adam_lrs:
         table.notes.append(
