@@ -69,6 +69,7 @@ def test_times_in_the_table_come_from_the_clock(measured):
     assert target["first step (s)"] == curve["seconds"][0] == 1.0
     assert target["renders"] == row["to 1e-4 / render"]
     assert target["renders after the first step"] == row["to 1e-4 (s)"] - 1.0
+    assert target["renders, fastest fit / fastest render"] == row["to 1e-4 (s)"]  # one warm fit
 
 
 def test_lm_reaches_1e4_on_the_noise_free_case(measured):

@@ -158,11 +158,14 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
                 runs = [_timed_fit(start, target, truth, layout, x_true, solver)[0]
                         for _ in range(max(1, warm))]
                 runs.sort(key=lambda c: c["seconds"][-1])
-                curves.append(runs[len(runs) // 2])  # the median warm fit by its total time
+                # the median warm fit by its total time; every warm fit's time to 1e-4 kept
+                curves.append(dict(runs[len(runs) // 2], warm_to_1e4=[
+                    first_time(c, THRESHOLDS[-1]) for c in runs]))
                 compiles.append(cold.compile_seconds)
             # the render is timed before and after the case's fits, against drifting load
             render_times += time_call(render, repeats=render_repeats)["times"]
             render_s = float(np.median(render_times))
+            render_min = float(np.min(render_times))
             floor = x_opt = None
             lm = next((c for c in curves if c["solver"] == "lm"), None)
             if noise and lm is not None:
@@ -202,7 +205,7 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
                                          floor=floor, render_seconds=render_s))
                 if not noise:
                     target_rows.append((size, name, 1e3 * render_s, 1e3 * prepare_s, t4, ratio,
-                                        curve))
+                                        render_min, curve))
     table.notes += [
         ("scene: fitting.bench (icosphere, 5,120 faces; 11 free numbers: diffuse and specular "
         "triples, shininess, attenuation_k, light position; each started 30-45% away); error: "
@@ -241,22 +244,28 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
         target = Table("fitting_target",
                        f"Fitting target: time to 1e-4 against hard renders, {big}x{big}, noise-free",
                        ["solver", "hard render (ms)", "prepare (ms)", "first step (s)",
-                        "to 1e-4 (s)", "renders", "renders after the first step", "target",
+                        "to 1e-4 (s)", "renders", "renders after the first step",
+                        "renders, fastest fit / fastest render", "target",
                         "met"])
-        for size, name, render_ms, prepare_ms, t4, ratio, curve in target_rows:
+        for size, name, render_ms, prepare_ms, t4, ratio, render_min, curve in target_rows:
             if size != big:
                 continue
             first = curve["seconds"][0]
+            reached = [t for t in curve.get("warm_to_1e4", [t4]) if t is not None]
+            fastest = min(reached) / render_min if reached else None
             target.add(name, render_ms, prepare_ms, first, "not reached" if t4 is None else t4,
                        ratio, None if t4 is None else (t4 - first) / (1e-3 * render_ms),
-                       TARGET_RENDERS, None if ratio is None else ratio <= TARGET_RENDERS)
+                       fastest, TARGET_RENDERS, None if ratio is None else ratio <= TARGET_RENDERS)
         target.notes.append(
             f"renders = (time to 1e-4) / (median hard render of the same scene), both measured "
             "in this run; prepare: check_inputs + build_problem (one rasterization and the "
             "per-pixel cache, median, measured apart), part of every fit; first step: from the "
             "call of the fit to the first step's stamp (preparation, the linear start of the "
             "coefficients, the first residual and Jacobian); renders after the first step: "
-            "(to 1e-4 - first step) / render, the iterations' share; the issue's target: at "
+            "(to 1e-4 - first step) / render, the iterations' share; fastest fit / fastest "
+            "render: the least time to 1e-4 of the warm fits over the least render time (less "
+            "exposed to the shared machine's load; 'met' is judged on the medians); the "
+            "issue's target: at "
             f"most {TARGET_RENDERS:g} at 256x256"
             + ("" if big == 256 else f" (this run's largest size is {big}x{big})"))
         tables.append(target)
@@ -267,7 +276,7 @@ def run(quick: bool) -> list[Table]:
     if quick:
         return measure([32], [0.0, NOISE], adam_lrs=(1e-2, 1e-1), adam_steps=300, warm=1,
                        render_repeats=3)
-    return measure([64, 128, 256], [0.0, NOISE])
+    return measure([64, 128, 256], [0.0, NOISE], warm=5)
 
 
 def plot(tables, folder) -> list[str]:
