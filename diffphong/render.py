@@ -20,8 +20,8 @@ from jaxtyping import Array, Float
 from .blend import blend_hard, blend_soft
 from .camera import view_to_screen, world_to_view
 from .clip import clip_faces, unclipped_faces
-from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
-                     default_capacities, rasterize_pieces, triangle_area2)
+from .raster import (COVERAGE_LOGIT, MIN_AREA, TILE, Capacities, Fragments, RasterStats,
+                     capacities_for, default_capacities, rasterize_pieces, triangle_area2)
 from .scene import Scene
 from .shading import Geometry, scene_geometry, shade
 
@@ -30,7 +30,9 @@ TRACE_COUNTS: Counter = Counter()
 _CAPACITY_CACHE: dict = {}
 
 
-def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
+def _pieces(scene: Scene, geometry: Geometry, caps: Capacities):
+    """Camera, clipping and culling: what the rasterizer draws (screen corners, view depths,
+    barycentrics in the original face or None when nothing is clipped, face, drawable)."""
     cam = scene.camera
     view = world_to_view(cam, geometry.vertices)[geometry.faces]  # (F, 3, 3)
     if caps.clip:
@@ -42,21 +44,33 @@ def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple
     ok = pieces.valid & (jnp.abs(area) > MIN_AREA)
     if scene.cull_backfaces:
         ok = ok & (area > 0)
+    return (screen, pieces.view[..., 2], pieces.bary if caps.clip else None, pieces.face, ok,
+            crossing)
+
+
+def _raster_options(scene: Scene) -> dict:
     soft = scene.raster.mode == "soft"
-    fragments, stats = rasterize_pieces(
-        screen, pieces.view[..., 2], pieces.bary if caps.clip else None, pieces.face, ok,
-        width=scene.width,
-        height=scene.height, k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
-        perspective=cam.projection == "perspective", sigma=scene.raster.sigma, caps=caps)
+    return dict(width=scene.width, height=scene.height,
+                k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
+                perspective=scene.camera.projection == "perspective", sigma=scene.raster.sigma)
+
+
+def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
+    screen, depth, bary, face, ok, crossing = _pieces(scene, geometry, caps)
+    fragments, stats = rasterize_pieces(screen, depth, bary, face, ok, caps=caps,
+                                        **_raster_options(scene))
     return fragments, stats._replace(crossing=crossing)
 
 
-def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
-    colours = shade(scene, geometry, fragments)
+def _blend(scene: Scene, fragments: Fragments, colours: Array) -> Array:
     if scene.raster.mode == "soft":
         return blend_soft(fragments, colours, scene.background, scene.raster.sigma,
                           scene.raster.gamma, scene.camera.near, scene.camera.far)
     return blend_hard(fragments, colours, scene.background)
+
+
+def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
+    return _blend(scene, fragments, shade(scene, geometry, fragments))
 
 
 @eqx.filter_jit
@@ -112,6 +126,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     if caps is None:
         clip = _is_traced(scene) or _crosses_near_or_far(scene)
         caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip)
+        if not clip:  # size the binning from the concrete scene: one compilation, not two
+            caps = capacities_for(_binning_needs(scene), caps, k)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -146,6 +162,56 @@ def _crosses_near_or_far(scene: Scene) -> bool:
         if np.any(~inside & ~outside):
             return True
     return False
+
+
+def _binning_needs(scene: Scene) -> RasterStats:
+    """What the selection pass will need, computed on the host (NumPy, float64) from a
+    concrete scene in which no face crosses the near or far plane: the (tile, face) pairs and
+    the busiest tile's count, as `raster._bin_pairs` forms them. A first guess that is too
+    small would cost a second compilation (the overflow retry), so the first call of a
+    structure compiles once; rounding differences from the traced float32 values are
+    covered by the headroom of `capacities_for` and, failing that, by the retry."""
+    cam = scene.camera
+    eye, target, up = (np.asarray(x, np.float64) for x in (cam.eye, cam.target, cam.up))
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, up)
+    r = r / np.linalg.norm(r)
+    u = np.cross(r, f)
+    width, height, tile = scene.width, scene.height, TILE
+    ntx, nty = -(-width // tile), -(-height // tile)
+    soft = scene.raster.mode == "soft"
+    margin_px = (np.sqrt(float(scene.raster.sigma) * COVERAGE_LOGIT) if soft else 0.0) * height / 2
+    aspect = width / height
+    near, far = float(cam.near), float(cam.far)
+    hist = np.zeros((nty + 1, ntx + 1), np.int64)
+    pairs = 0
+    for obj in scene.objects:
+        d = np.asarray(obj.mesh.vertices, np.float64) - eye
+        view = np.stack([d @ r, d @ u, d @ f], -1)[obj.mesh.faces.array]  # (F, 3, 3)
+        depth = view[..., 2]
+        inside = (depth.min(1) >= near) & (depth.max(1) <= far)
+        if cam.projection == "perspective":
+            scale = 1.0 / (np.where(depth > 0, depth, 1.0) * np.tan(np.deg2rad(float(cam.fov_y_deg)) / 2))
+        else:
+            scale = 2.0 / float(cam.ortho_height)
+        sx, sy = view[..., 0] * scale, view[..., 1] * scale
+        area = (sx[:, 1] - sx[:, 0]) * (sy[:, 2] - sy[:, 0]) - (sy[:, 1] - sy[:, 0]) * (sx[:, 2] - sx[:, 0])
+        ok = inside & (np.abs(area) > MIN_AREA) & ((area > 0) if scene.cull_backfaces else True)
+        col = (sx / aspect + 1.0) * width / 2.0 - 0.5
+        row = (1.0 - sy) * height / 2.0 - 0.5
+        top = float(max(width, height)) + 1
+        c0 = np.maximum(np.ceil(np.clip(col.min(1) - margin_px, -1, top)), 0).astype(np.int64)
+        r0 = np.maximum(np.ceil(np.clip(row.min(1) - margin_px, -1, top)), 0).astype(np.int64)
+        c1 = np.minimum(np.floor(np.clip(col.max(1) + margin_px, -1, top)), width - 1).astype(np.int64)
+        r1 = np.minimum(np.floor(np.clip(row.max(1) + margin_px, -1, top)), height - 1).astype(np.int64)
+        drawn = ok & (c0 <= c1) & (r0 <= r1)
+        tx0, tx1, ty0, ty1 = (x[drawn] // tile for x in (c0, c1, r0, r1))
+        pairs += int(np.sum((tx1 - tx0 + 1) * (ty1 - ty0 + 1)))
+        for ty, tx, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1),
+                             (ty1 + 1, tx1 + 1, 1)):  # rectangles as a 2-D difference array
+            np.add.at(hist, (ty, tx), sign)
+    per_tile = int(np.cumsum(np.cumsum(hist, 0), 1)[:nty, :ntx].max(initial=0))
+    return RasterStats(pairs_needed=pairs, per_tile_needed=per_tile)
 
 
 def render(scene: Scene, capacities: Capacities | None = None) -> Float[Array, "H W 3"]:
