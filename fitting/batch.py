@@ -30,6 +30,7 @@ function serves every chunk.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -52,7 +53,6 @@ from diffphong.raster import (
     default_capacities,
 )
 from diffphong.render import (
-    _CAPACITY_CACHE,
     _capacity_key,
     _crosses_near_or_far,
     _rasterize_impl,
@@ -274,6 +274,7 @@ def _raster_pixels(scenes: Scene, caps: Capacities):
 
 
 _CAPACITIES: dict = {}
+_RENDER = importlib.import_module("diffphong.render")  # the module (diffphong.render is also a function)
 
 
 def _rasterize_group(scenes: Sequence[Scene]):
@@ -281,7 +282,7 @@ def _rasterize_group(scenes: Sequence[Scene]):
     grown (as `diffphong.render` does for one scene) until no problem's binning overflows."""
     first = canonicalize(scenes[0])
     key = _capacity_key(first)
-    caps = _CAPACITIES.get(key) or _CAPACITY_CACHE.get(key)
+    caps = _CAPACITIES.get(key) or _RENDER._CAPACITY_CACHE.get(key)
     if caps is None:
         clip = _crosses_near_or_far(first)
         caps = default_capacities((3 if clip else 1) * first.num_faces, 1, clip)

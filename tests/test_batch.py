@@ -220,3 +220,155 @@ def test_cli_fits_a_synth_dataset(tmp_path, capsys):
     fitted = json.loads((out / "scene_0000.json").read_text())
     assert fitted["fit"]["result"] == "successful" and "truth_errors" in fitted
     assert os.path.exists(os.path.join(out, fitted["objects"][0]["mesh"]))
+
+
+# ------------------------------------------------------------------------ batched paths
+
+
+def _mixed_problems(folder, noise=0.0):
+    """Four problems of two meshes and two image sizes (two groups for the batched
+    preparation); in the dense group, problem 3's sphere is farther away, with more faces per
+    screen tile, so that it needs larger binning capacities than problem 2."""
+    from diffphong.render import render
+    from diffphong.scene import load_scene
+
+    meshes = {"ico.obj": ts.icosphere(1), "dense.obj": ts.icosphere(3)}
+    rng = np.random.default_rng(5)
+    starts, targets, masks = [], [], []
+    cases = [("ico.obj", 24, 20, (0.0, 0.3, 3.5)), ("ico.obj", 24, 20, (0.4, 0.2, 3.2)),
+             ("dense.obj", 20, 16, (0.0, 0.3, 2.4)), ("dense.obj", 20, 16, (0.0, 0.3, 3.0))]
+    for i, (mesh, w, h, eye) in enumerate(cases):
+        camera = ts.perspective_camera(eye=eye, far=20.0)
+        truth = ts.scene_dict([(mesh, ts.material(diffuse=(0.6, 0.4, 0.3), specular=0.3,
+                                                  shininess=15.0 + 7 * i))],
+                              width=w, height=h, camera=camera)
+        start = ts.scene_dict([(mesh, ts.material(diffuse=(0.8, 0.3, 0.4), specular=0.2,
+                                                  shininess=25.0))], width=w, height=h,
+                              camera=camera)
+        truth = load_scene(ts.write_scene(folder, truth, meshes, name=f"truth_{i}.json"))
+        starts.append(load_scene(ts.write_scene(folder, start, meshes, name=f"start_{i}.json")))
+        image = np.asarray(render(truth), np.float64)
+        targets.append(image + rng.normal(0.0, noise, image.shape) if noise else image)
+        mask = np.ones((h, w))
+        mask[: h // 3, : w // 2] = 0.0  # some drawn pixels without weight
+        masks.append(mask)
+    return starts, targets, masks
+
+
+def test_batched_preparation_equals_building_each_problem(tmp_path, monkeypatch):
+    """The vmapped rasterize + NumPy gathering gives the stacked arrays that building each
+    problem alone (`objective.build_problem`, the fitter's own path) and padding gives, with
+    capacities grown for the problem that needs more (none of its faces dropped)."""
+    import importlib
+
+    import jax
+
+    from diffphong.render import rasterize
+    from fitting import batch
+    from fitting.objective import build_problem
+    from fitting.params import make_layout
+
+    free = "diffuse,specular,shininess"
+    starts, targets, masks = _mixed_problems(tmp_path)
+    render_module = importlib.import_module("diffphong.render")
+    monkeypatch.setattr(batch, "_CAPACITIES", {})
+    monkeypatch.setattr(render_module, "_CAPACITY_CACHE", {})
+    rasterize(starts[2])  # seeds the capacities of the dense group with problem 2's needs
+    seeded = dict(render_module._CAPACITY_CACHE)
+    prepared = batch.prepare_problems(starts, targets, free, masks=masks)
+    key = next(iter(seeded))
+    assert batch._CAPACITIES[key].per_tile > seeded[key].per_tile  # grown for problem 3
+
+    layout = make_layout(free, [starts[0]])
+    alone = []
+    for s, t, m in zip(starts, targets, masks):
+        sqrt_w = np.sqrt(np.repeat(m[..., None], 3, axis=-1))
+        alone.append(build_problem([s], [t], layout, [sqrt_w]))
+    assert prepared.shapes == batch.Shapes(20, 24, max(int(p.views[0].target.shape[0])
+                                                       for p in alone), 0, 0)
+    expected = batch._stack([batch._padded(p, prepared.shapes) for p in alone])
+    got, want = jax.tree_util.tree_leaves(prepared.problems), jax.tree_util.tree_leaves(expected)
+    assert jax.tree_util.tree_structure(prepared.problems) == jax.tree_util.tree_structure(expected)
+    for a, b in zip(got, want):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        # float32: the vmapped call rounds a few normals and view directions differently
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
+    assert prepared.counts == [int(np.count_nonzero(np.sqrt(m))) * 3 for m in masks]
+    assert [r.stop for r in prepared.rows] == [p.num_residuals for p in alone]
+    np.testing.assert_array_equal(prepared.theta0[0], np.asarray(batch.to_theta(layout, starts[0])))
+
+
+@pytest.mark.slow  # float64 compiles of the model and its Jacobian: ~30 s
+def test_batched_report_equals_analyse_per_problem(tmp_path, x64):
+    """`uncertainty.analyse_batch` over the padded batch gives what `analyse` gives for each
+    unpadded problem (noisy targets, so the standard errors are well above rounding)."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import batch
+    from fitting.objective import build_problem
+    from fitting.params import make_layout
+    from fitting.uncertainty import analyse, analyse_batch, length_scales, residuals_and_jacobian
+
+    free = "diffuse,specular,shininess,light_position"
+    starts, targets, masks = _mixed_problems(tmp_path, noise=2e-3)
+    prepared = batch.prepare_problems(starts, targets, free, masks=masks)
+    layout = prepared.layout
+    thetas = prepared.theta0 + 0.01  # any point will do: the report is a function of it
+    stacked = jax.tree_util.tree_map(jnp.asarray, prepared.problems)
+    both = jax.jit(residuals_and_jacobian)
+    r, jac = jax.vmap(both)(stacked, jnp.asarray(thetas))
+    view = prepared.problems.views[0]
+    models = np.asarray(view.target * view.sqrt_weight).reshape(len(starts), -1)
+    centres = np.stack([batch._centres(s) for s in starts])
+    cameras = np.stack([np.asarray(s.camera.target) for s in starts])
+    infos = analyse_batch(layout, thetas, r, jac, models, [x.stop for x in prepared.rows],
+                          length_scales(layout, thetas, centres, cameras), rows=prepared.rows)
+    for i, (s, t, m) in enumerate(zip(starts, targets, masks)):
+        sqrt_w = np.sqrt(np.repeat(m[..., None], 3, axis=-1))
+        problem = build_problem([s], [t], make_layout(free, [s]), [sqrt_w])
+        theta = jnp.asarray(thetas[i])
+        want = analyse(problem, theta, r=None, jac=None) if i == 0 else \
+            analyse(problem, theta, r=both(problem, theta)[0], jac=both(problem, theta)[1])
+        got = infos[i]
+        assert got["n_residuals"] == want["n_residuals"]
+        np.testing.assert_array_equal(got["flagged"], want["flagged"])
+        np.testing.assert_allclose(got["standard_errors"], want["standard_errors"], rtol=1e-9)
+        np.testing.assert_allclose(got["covariance"], want["covariance"], rtol=1e-8, atol=1e-18)
+        np.testing.assert_allclose(got["sigma"], want["sigma"], rtol=1e-12)
+        np.testing.assert_allclose(got["jacobian"], want["jacobian"], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(got["identifiability"]["singular_values"],
+                                   want["identifiability"]["singular_values"], rtol=1e-9,
+                                   atol=1e-12)
+        assert got["identifiability"]["unidentifiable"] == want["identifiability"]["unidentifiable"]
+
+
+@pytest.mark.slow  # compiles both solvers vmapped in float64: ~60 s
+def test_lean_lm_takes_optimistix_steps(tmp_path, x64):
+    """`batch.lm_solve` (the batch's LM loop, which carries J^T J instead of J) takes the
+    steps of `solve.solve_problem` with optimistix's LM: in float64, under vmap over padded
+    problems, the same iteration counts and solutions on noise-free targets, and the same
+    solutions on noisy ones (where the last steps, decided at rounding level by the Cauchy
+    test, may differ in number)."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import batch
+    from fitting.solve import solve_problem
+
+    config = batch._config("lm", 100, 1e-10, 1e-12, True)
+    lean = jax.jit(jax.vmap(lambda p, t: batch.lm_solve(p, t, config)))
+    ref = jax.jit(jax.vmap(lambda p, t: solve_problem(p, t, config)))
+    for noise in (0.0, 1e-3):
+        starts, targets, masks = _mixed_problems(tmp_path / str(noise), noise=noise)
+        prepared = batch.prepare_problems(starts, targets, "diffuse,specular,shininess",
+                                          masks=masks)
+        stacked = jax.tree_util.tree_map(jnp.asarray, prepared.problems)
+        theta0 = jnp.asarray(prepared.theta0)
+        got, want = lean(stacked, theta0), ref(stacked, theta0)
+        np.testing.assert_array_equal(got[1]["result"], want[1]["result"])
+        assert np.all(np.asarray(want[1]["steps"]) > 3)
+        if noise == 0.0:
+            np.testing.assert_array_equal(got[1]["steps"], want[1]["steps"])
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got[1]["cost"], want[1]["cost"], rtol=1e-9, atol=1e-24)
