@@ -20,6 +20,8 @@ FAMILIES = {
     "model": "model",
     "mitsuba": "mitsuba_side",
     "profile": "profile",
+    "fitting": "fitting_family",
+    "mitsuba_fit": "mitsuba_fit",
 }
 
 

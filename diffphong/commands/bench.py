@@ -1,6 +1,7 @@
 """`diffphong bench [--quick] [--out DIR] [--only NAMES]`: speed against error, scaling,
-model-only-what-is-needed and Mitsuba side by side; tables on stdout, Markdown, CSV and PNG
-plots in DIR."""
+model-only-what-is-needed, Mitsuba side by side, the stage profile, fitting speed against
+error per solver, and Mitsuba with Adam against our fitter; tables on stdout, Markdown, CSV
+and PNG plots in DIR."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ def add_arguments(p):
     p.add_argument("--out", default="bench_out", help="output folder (default bench_out/)")
     p.add_argument("--only", default="",
                    help="comma-separated families to run (default all): "
-                        "speed_error, scaling, model, mitsuba, profile")
+                        "speed_error, scaling, model, mitsuba, profile, fitting, mitsuba_fit")
 
 
 def run(args) -> int:
