@@ -50,11 +50,9 @@ from diffphong.raster import (
     Fragments,
     RasterStats,
     capacities_for,
-    default_capacities,
 )
 from diffphong.render import (
     _capacity_key,
-    _crosses_near_or_far,
     _rasterize_impl,
     canonicalize,
 )
@@ -278,14 +276,17 @@ _RENDER = importlib.import_module("diffphong.render")  # the module (diffphong.r
 
 
 def _rasterize_group(scenes: Sequence[Scene]):
-    """`_raster_pixels` of a group of scenes of one structure and mesh size, with capacities
-    grown (as `diffphong.render` does for one scene) until no problem's binning overflows."""
+    """`_raster_pixels` of a group of scenes of one structure and mesh size. The binning
+    capacities start from what the group's first scene needs (with `capacities_for`'s
+    headroom: the binning's cost grows with them) and are grown, as `diffphong.render` does
+    for one scene, until no problem of the group overflows; they are kept for the next call."""
     first = canonicalize(scenes[0])
     key = _capacity_key(first)
-    caps = _CAPACITIES.get(key) or _RENDER._CAPACITY_CACHE.get(key)
+    caps = _CAPACITIES.get(key)
     if caps is None:
-        clip = _crosses_near_or_far(first)
-        caps = default_capacities((3 if clip else 1) * first.num_faces, 1, clip)
+        _, sized = _RENDER._run_binned(_RENDER._rasterize_jit, first, None)
+        _, stats = _RENDER._rasterize_jit(first, sized)
+        caps = capacities_for(stats, Capacities(1, 1, sized.tile, sized.clip), 1)
     stacked = _stack_scenes(scenes)
     while True:
         out = jax.device_get(_raster_pixels(stacked, caps))
@@ -472,7 +473,7 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
     p = theta0.shape[0]
 
     def stopped(s):
-        at_floor = jnp.sum(s["r"] ** 2) <= floor
+        at_floor = s["rr"] <= floor
         return s["terminate"] | (s["since"] >= STALL_STEPS) | \
             ((s["since"] >= FLOOR_STALL_STEPS) & at_floor)
 
@@ -480,12 +481,15 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
         return ~stopped(s) & (s["result"] == _SUCCESSFUL) & (s["steps"] < config.max_steps)
 
     def step(s):
-        r_eval = residuals(s["y_eval"], problem)
-        jac = jacobian(s["y_eval"], problem)
-        jtj_eval, jtr_eval = jac.T @ jac, jac.T @ r_eval
+        # computed once and kept (XLA would otherwise re-evaluate the model in each fusion
+        # that reads the residuals), and one product gives J^T J, J^T r and r^T r
+        r_eval = jax.lax.optimization_barrier(residuals(s["y_eval"], problem))
+        both = jnp.concatenate([jacobian(s["y_eval"], problem), r_eval[:, None]], axis=1)
+        gram = both.T @ both
+        jtj_eval, jtr_eval, rr_eval = gram[:p, :p], gram[:p, p], gram[p, p]
         d = s["y_eval"] - s["y"]
         predicted = d @ s["jtr"] + 0.5 * d @ (s["jtj"] @ d)
-        change = 0.5 * jnp.sum(r_eval ** 2) - 0.5 * jnp.sum(s["r"] ** 2)
+        change = 0.5 * rr_eval - 0.5 * s["rr"]
         accept = (change <= _LOW_CUTOFF * predicted) | s["first"]
         good = (change < TRUST_HIGH_CUTOFF * predicted) & (predicted < 0) & ~s["first"]
         size = jnp.where(accept, jnp.where(good, _HIGH_CONSTANT, 1.0), _LOW_CONSTANT) * s["size"]
@@ -499,12 +503,14 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
         delta = jax.scipy.linalg.cho_solve(
             jax.scipy.linalg.cho_factor(jtj + damping * jnp.eye(p, dtype=dtype)), jtr)
         return {"y": y, "y_eval": y - delta, "r": jnp.where(accept, r_eval, s["r"]),
+                "rr": jnp.where(accept, rr_eval, s["rr"]),
                 "jtj": jtj, "jtr": jtr, "size": size.astype(dtype), "first": jnp.asarray(False),
                 "terminate": accept & converged, "since": jnp.where(accept, 0, s["since"] + 1),
                 "steps": s["steps"] + 1,
                 "result": jnp.where(jnp.all(jnp.isfinite(y)), _SUCCESSFUL, _NONFINITE)}
 
     start = {"y": theta0, "y_eval": theta0, "r": jnp.zeros(problem.num_residuals, dtype),
+             "rr": jnp.zeros((), dtype),
              "jtj": jnp.zeros((p, p), dtype), "jtr": jnp.zeros(p, dtype),
              "size": jnp.asarray(1.0, dtype), "first": jnp.asarray(True),
              "terminate": jnp.asarray(False), "since": jnp.asarray(0), "steps": jnp.asarray(0),
@@ -651,20 +657,22 @@ def _applier(layout: Layout, scene: Scene):
         """The scenes with their free leaves set from the rows of thetas (xs: their
         constrained values)."""
         flat = [jax.tree_util.tree_flatten(s) for s in scenes]
-        values = []
-        for x, (leaves, own) in zip(xs, flat):
-            values.append([] if own != treedef else
-                          [x[layout.units[k].offset:layout.units[k].offset + layout.units[k].size]
-                           .reshape(layout.units[k].shape).astype(np.asarray(leaves[j]).dtype)
-                           for j, k in slots])
-        values = jax.device_put(values)  # one transfer for every problem's values
+        same = [own == treedef for _, own in flat]
+        # one transfer per unit for the whole batch, split into rows by one operation
+        columns = {}
+        for j, k in slots:
+            u = layout.units[k]
+            dtype = np.asarray(flat[0][0][j]).dtype
+            block = xs[:, u.offset:u.offset + u.size].reshape((len(scenes),) + u.shape)
+            columns[j] = list(jax.device_put(block.astype(dtype)))
         out = []
-        for theta, s, (leaves, own), vals in zip(thetas, scenes, flat, values):
-            if own != treedef:
+        for i, (theta, s, (leaves, _)) in enumerate(zip(thetas, scenes, flat)):
+            if not same[i] or any(np.asarray(leaves[j]).dtype != columns[j][i].dtype
+                                  for j, _ in slots):
                 out.append(apply(layout, theta, s))
                 continue
-            for (j, _), v in zip(slots, vals):
-                leaves[j] = v
+            for j, _ in slots:
+                leaves[j] = columns[j][i]
             out.append(jax.tree_util.tree_unflatten(treedef, leaves))
         return out
     return put

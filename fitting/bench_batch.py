@@ -4,9 +4,10 @@
 320-face sphere; diffuse, specular and shininess free: 7 numbers; noise-free targets of
 random materials, starts 30-40% away). For each size B it times one `fit_batch` call over
 the first B problems after a warm-up call of the same shapes (so compilation is excluded;
-preparation, i.e. rasterizing and padding, and the per-problem analysis are included), and
-it times `fitting.fit` one problem after another (after its own warm-up). Run it as
-``python -m fitting.bench_batch [--quick]``.
+preparation, i.e. rasterizing and padding, and the report are included), and it times
+`fitting.fit` one problem after another over the first 64 problems (after its own warm-up),
+once before and once after the batches; the speedup is against the faster of the two loop
+runs. Run it as ``python -m fitting.bench_batch [--quick]``.
 """
 
 from __future__ import annotations
@@ -68,16 +69,18 @@ def _loop_rate(starts, targets, count: int) -> tuple[float, int]:
 
 def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict]:
     """One dict per batch size: fits_per_second (fit_batch), loop_fits_per_second
-    (fitting.fit one by one), speedup, seconds, compile_seconds, successful, devices."""
+    (fitting.fit one by one: the faster of the runs before and after the batches, which are
+    loop_before and loop_after), speedup, seconds (prepare + solve + finish), their parts,
+    compile_seconds, successful, devices."""
     import jax
 
     from fitting import batch
 
     sizes = (1, 4, 16) if quick else tuple(sizes)
-    loop_count = 4 if quick else 16
+    loop_count = 4 if quick else 64
     with tempfile.TemporaryDirectory() as folder:
         starts, targets = _problems(max(max(sizes), loop_count), folder)
-        loop_rate, loop_ok = _loop_rate(starts, targets, loop_count)
+        loop_before, loop_ok = _loop_rate(starts, targets, loop_count)
         rows = []
         for size in sizes:
             warm = batch.fit_batch(starts[:size], targets[:size], FREE)
@@ -96,12 +99,16 @@ def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict
                          "solve_seconds": solve_end - solve_begin, "finish_seconds": end - solve_end,
                          "solve_fits_per_second": size / (solve_end - solve_begin),
                          "max_iterations": int(out["steps"].max()),
-                         "loop_fits_per_second": loop_rate,
-                         "speedup": size / seconds / loop_rate, "seconds": seconds,
+                         "seconds": seconds,
                          "compile_seconds": warm[0].compile_seconds,
                          "successful": sum(r.success for r in results),
                          "loop_successful": f"{loop_ok}/{loop_count}",
                          "devices": len(jax.devices())})
+        loop_after, _ = _loop_rate(starts, targets, loop_count)
+    loop_rate = max(loop_before, loop_after)
+    for row in rows:
+        row.update(loop_fits_per_second=loop_rate, loop_before=loop_before, loop_after=loop_after,
+                   speedup=row["fits_per_second"] / loop_rate)
     return rows
 
 
@@ -111,7 +118,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rows = batch_benchmark(quick=args.quick)
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"{time.strftime('%Y-%m-%d')}")
+          f"{time.strftime('%Y-%m-%d %H:%M')}; fitting.fit in a loop ({rows[0]['loop_successful']} successful): "
+          f"{rows[0]['loop_before']:.1f} fits/s before the batches, {rows[0]['loop_after']:.1f} "
+          "after (the faster is used)")
     print("| batch | fits/s batch | fits/s loop | speedup | batch s (prepare + solve + report) "
           "| fits/s of the solve alone | compile s | ok |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")

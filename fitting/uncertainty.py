@@ -110,9 +110,34 @@ def analyse_batch(layout: Layout, thetas, r, jac, models, n_residuals, scales, t
     _, s, vt = np.linalg.svd(jac_x * np.asarray(scales, np.float64)[:, None, :],
                              full_matrices=False)
     jtj = np.einsum("bnp,bnq->bpq", jac_x, jac_x)
-    return [_summary(layout, s[i], vt[i], float(norms[i]), float(sigma2[i]), jtj[i], int(n[i]), tol,
-                     jac_x[i] if rows is None else jac_x[i][rows[i]])
-            for i in range(jac.shape[0])]
+    described = _described(layout)
+    infos = [_summary(layout, s[i], vt[i], float(norms[i]), float(sigma2[i]), jtj[i], int(n[i]),
+                      tol, jac_x[i] if rows is None else jac_x[i][rows[i]], described,
+                      covariance=False)
+             for i in range(jac.shape[0])]
+    # the covariances: one stacked pseudo-inverse per pattern of flagged parameters
+    patterns: dict = {}
+    for i, info in enumerate(infos):
+        patterns.setdefault(info["flagged"].tobytes(), []).append(i)
+    for members in patterns.values():
+        keep = ~infos[members[0]]["flagged"]
+        if not keep.any():
+            continue
+        inv = np.linalg.pinv(jtj[members][:, keep][:, :, keep])
+        for i, block in zip(members, inv):
+            _set_covariance(infos[i], keep, sigma2[i] * block)
+    return infos
+
+
+def _set_covariance(info: dict, keep: np.ndarray, block: np.ndarray) -> None:
+    info["covariance"][np.ix_(keep, keep)] = block
+    info["standard_errors"][keep] = np.sqrt(np.maximum(np.diag(block), 0.0))
+
+
+def _described(layout: Layout) -> tuple:
+    """Per theta entry its label and unit key, and each unit's slice (once per layout)."""
+    return (layout.labels(), [u.key for u in layout.units for _ in range(u.size)],
+            [slice(u.offset, u.offset + u.size) for u in layout.units])
 
 
 def length_scales(layout: Layout, thetas, centres, camera_targets) -> np.ndarray:
@@ -130,12 +155,12 @@ def length_scales(layout: Layout, thetas, centres, camera_targets) -> np.ndarray
 
 
 def _summary(layout: Layout, s, vt, norm: float, sigma2: float, jtj_x, n: int, tol: float,
-             jac_x) -> dict:
+             jac_x, described: tuple | None = None, covariance: bool = True) -> dict:
     """The report from the relative Jacobian's singular values `s` and right vectors `vt`,
-    the weighted model's norm, sigma^2 and J^T J in the parameters' own units."""
+    the weighted model's norm, sigma^2 and J^T J in the parameters' own units (with
+    `covariance` False the covariance and standard errors are left NaN, for the caller)."""
     p = jtj_x.shape[0]
-    labels = layout.labels()
-    entry_unit = [u.key for u in layout.units for _ in range(u.size)]
+    labels, entry_unit, slices = _described(layout) if described is None else described
     groups: dict[tuple, list] = {}
     flagged = np.zeros(p, bool)
     for si, v in zip(s, vt):
@@ -145,20 +170,16 @@ def _summary(layout: Layout, s, vt, norm: float, sigma2: float, jtj_x, n: int, t
         flagged[members] = True
         keys = tuple(dict.fromkeys(entry_unit[j] for j in members))
         groups.setdefault(keys, []).extend(labels[j] for j in members)
-    for k, u in enumerate(layout.units):  # a unit is reported as a whole
-        if flagged[u.offset:u.offset + u.size].any():
-            flagged[u.offset:u.offset + u.size] = True
+    for sl in slices:  # a unit is reported as a whole
+        if flagged[sl].any():
+            flagged[sl] = True
     unidentifiable = [{"parameters": list(keys), "message": _words(list(keys), sorted(set(lab)), layout)}
                       for keys, lab in groups.items()]
     keep = ~flagged
     se = np.full(p, np.nan)
     cov = np.full((p, p), np.nan)
-    if keep.any():
-        inv = np.linalg.pinv(jtj_x[np.ix_(keep, keep)])
-        cov[np.ix_(keep, keep)] = sigma2 * inv
-        se[keep] = np.sqrt(np.maximum(np.diag(cov)[keep], 0.0))
     smin = float(s[-1]) if s.size else 0.0
-    return {
+    info = {
         "standard_errors": se, "covariance": cov, "flagged": flagged, "sigma": np.sqrt(sigma2),
         "n_residuals": n, "jacobian": jac_x,
         "identifiability": {
@@ -168,3 +189,6 @@ def _summary(layout: Layout, s, vt, norm: float, sigma2: float, jtj_x, n: int, t
             "unidentifiable": unidentifiable,
         },
     }
+    if covariance and keep.any():
+        _set_covariance(info, keep, sigma2 * np.linalg.pinv(jtj_x[np.ix_(keep, keep)]))
+    return info

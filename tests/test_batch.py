@@ -308,7 +308,12 @@ def test_batched_report_equals_analyse_per_problem(tmp_path, x64):
     from fitting import batch
     from fitting.objective import build_problem
     from fitting.params import make_layout
-    from fitting.uncertainty import analyse, analyse_batch, length_scales, residuals_and_jacobian
+    from fitting.uncertainty import (
+        analyse,
+        analyse_batch,
+        length_scales,
+        residuals_and_jacobian,
+    )
 
     free = "diffuse,specular,shininess,light_position"
     starts, targets, masks = _mixed_problems(tmp_path, noise=2e-3)
