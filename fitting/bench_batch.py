@@ -4,7 +4,8 @@
 320-face sphere; diffuse, specular and shininess free: 7 numbers; noise-free targets of
 random materials, starts 30-40% away). For each size B it times one `fit_batch` call over
 the first B problems after a warm-up call of the same shapes (so compilation is excluded;
-preparation, i.e. rasterizing and padding, and the report are included), and it times
+preparation, i.e. rasterizing and padding, and the report are included; the median of
+`repeats` calls), and it times
 `fitting.fit` one problem after another over the first 64 problems (after its own warm-up),
 once before and once after the batches; the speedup is against the faster of the two loop
 runs. Run it as ``python -m fitting.bench_batch [--quick]``.
@@ -67,7 +68,7 @@ def _loop_rate(starts, targets, count: int) -> tuple[float, int]:
     return count / (time.perf_counter() - begin), ok
 
 
-def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict]:
+def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False, repeats: int = 3) -> list[dict]:
     """One dict per batch size: fits_per_second (fit_batch), loop_fits_per_second
     (fitting.fit one by one: the faster of the runs before and after the batches, which are
     loop_before and loop_after), speedup, seconds (prepare + solve + finish), their parts,
@@ -84,16 +85,20 @@ def batch_benchmark(sizes=(1, 4, 16, 64, 256), quick: bool = False) -> list[dict
         rows = []
         for size in sizes:
             warm = batch.fit_batch(starts[:size], targets[:size], FREE)
-            # the same steps as fit_batch, timed one by one
+            # the same steps as fit_batch, timed one by one; the repeat of median total kept
             config, mesh = batch._config("lm", 100, 1e-10, 1e-12, True), batch.problem_mesh()
-            begin = time.perf_counter()
-            prepared = batch.prepare_problems(starts[:size], targets[:size], FREE)
-            solve_begin = time.perf_counter()
-            out, _ = batch.solve_prepared(prepared, config, mesh)
-            solve_end = time.perf_counter()
-            results = batch.finish(prepared, out, config, 0.0, 0.0)
-            end = time.perf_counter()
-            seconds = end - begin
+            runs = []
+            for _ in range(repeats):
+                begin = time.perf_counter()
+                prepared = batch.prepare_problems(starts[:size], targets[:size], FREE)
+                solve_begin = time.perf_counter()
+                out, _ = batch.solve_prepared(prepared, config, mesh)
+                solve_end = time.perf_counter()
+                results = batch.finish(prepared, out, config, 0.0, 0.0)
+                end = time.perf_counter()
+                runs.append((end - begin, begin, solve_begin, solve_end, end, out, results))
+            seconds, begin, solve_begin, solve_end, end, out, results = sorted(
+                runs, key=lambda run: run[0])[len(runs) // 2]
             rows.append({"batch_size": size, "fits_per_second": size / seconds,
                          "prepare_seconds": solve_begin - begin,
                          "solve_seconds": solve_end - solve_begin, "finish_seconds": end - solve_end,
