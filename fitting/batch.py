@@ -1,9 +1,10 @@
 """Many independent fits in one compiled call: `vmap` over problems, sharded over devices.
 
 N problems of one scene *structure* (same numbers of objects and lights, shading, raster
-mode, projection, free parameters) are fitted together by the fitter's own pure core
-(`fitting.solve.solve_problem` over `fitting.objective.Problem`). Each problem is
-rasterized once here; the solver only re-shades its cached points or fragments.
+mode, projection, free parameters) are fitted together over the fitter's own residuals
+(`fitting.objective.Problem`): with "lm" by `lm_solve` (below), with the other solvers by
+`fitting.solve.solve_problem`. Each problem is rasterized once here; the solver only
+re-shades its cached points or fragments.
 
 Preparation is batched where the problems allow it: for hard-mode per-pixel Phong problems
 (the fitter's cached-points case) every group of problems with one scene structure and mesh
@@ -19,10 +20,11 @@ padded pixels have weight 0 and padded faces are never referenced by a fragment,
 changes no residual and no answer. Meshes leave the per-problem scenes (their geometry is in
 the cached views), so scenes of different meshes share one pytree structure.
 
-The problem axis is split over a 1-D device mesh (axis ``"problems"``); with "lm",
-`jax.shard_map` gives each device its own solver loop over its share (a vmapped while-loop runs until the
-slowest problem of that device stops; finished problems are frozen), with no communication
-between devices. N is padded to a multiple of the device count, and with `batch_size` every
+The problem axis is split over a 1-D device mesh (axis ``"problems"``). With "lm",
+`jax.shard_map` gives each device its own solver loop over its share (a vmapped while-loop
+runs until the slowest problem of that device stops; finished problems are frozen), with no
+communication between devices; the other solvers run under jit with sharded inputs (one
+cross-device "any problem still running" per step). N is padded to a multiple of the device count, and with `batch_size` every
 chunk to the same size, by repeating a real problem whose results are dropped: one compiled
 function serves every chunk.
 """
