@@ -463,8 +463,10 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
     """Levenberg-Marquardt as `solve.make_solver(config)` composes it in optimistix (damped
     Newton steps with lambda = 1/step size through the normal equations and Cholesky,
     ClassicalTrustRegion with high cutoff TRUST_HIGH_CUTOFF, Cauchy termination in the max
-    norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order:
-    in float64 it takes the same steps to the same point. Its loop carries the residuals,
+    norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order.
+    In float64 it takes the same steps on noise-free targets; where the last steps are
+    decided at rounding level (noise, a model that cannot match the target) their number
+    can differ, the solution not (tests/test_batch.py). Its loop carries the residuals,
     J^T J and J^T r of the accepted point, not the Jacobian, which under vmap is what the
     batch's loop would otherwise copy and select every step."""
     dtype = theta0.dtype
