@@ -255,6 +255,7 @@ def _mixed_problems(folder, noise=0.0):
     return starts, targets, masks
 
 
+@pytest.mark.slow  # compiles the rasterizer for 2 structures, single and vmapped: ~17 s
 def test_batched_preparation_equals_building_each_problem(tmp_path, monkeypatch):
     """The vmapped rasterize + NumPy gathering gives the stacked arrays that building each
     problem alone (`objective.build_problem`, the fitter's own path) and padding gives, with
