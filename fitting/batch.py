@@ -2,8 +2,8 @@
 
 N problems of one scene *structure* (same numbers of objects and lights, shading, raster
 mode, projection, free parameters) are fitted together over the fitter's own residuals
-(`fitting.objective.Problem`): with "lm" by `lm_solve` (below), with the other solvers by
-`fitting.solve.solve_problem`. Each problem is rasterized once here; the solver only
+(`fitting.objective.Problem`) by `fitting.solve.solve_problem` (with "lm" its lean loop
+`lm_solve`). Each problem is rasterized once here; the solver only
 re-shades its cached points or fragments.
 
 Preparation is batched where the problems allow it: for hard-mode per-pixel Phong problems
@@ -11,9 +11,9 @@ Preparation is batched where the problems allow it: for hard-mode per-pixel Phon
 size is rasterized and cached in one compiled, vmapped call (the capacities of the binning
 stage are grown until no problem of the group overflows, so no face is dropped silently), and
 the drawn pixels are gathered in NumPy for the whole group at once. Other problems are
-built one by one (`objective.build_problem`). The "lm" solver runs a lean Levenberg-Marquardt
-(`lm_solve`): optimistix's LM step for step, whose loop carries J^T J and J^T r instead of
-the Jacobian. The report is one batched NumPy pass (`uncertainty.analyse_batch`).
+built one by one (`objective.build_problem`). The "lm" solver runs the lean
+Levenberg-Marquardt of `fitting.solve.lm_solve`: optimistix's LM step for step, whose loop
+carries J^T J and J^T r instead of the Jacobian. The report is one batched NumPy pass (`uncertainty.analyse_batch`).
 
 Problems that differ in image size, mesh size or drawn-pixel count are padded to the largest:
 padded pixels have weight 0 and padded faces are never referenced by a fragment, so padding
@@ -42,7 +42,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -69,25 +68,18 @@ from .objective import (
     _pixel_arrays,
     build_problem,
     cost,
-    jacobian,
-    residuals,
 )
 from .params import Layout, accessor, apply, constrained, grouped, make_layout, to_theta
 from .result import FitResult, grouped_errors
 from .solve import (
-    FLOOR_STALL_STEPS,
     SOLVERS,
-    STALL_STEPS,
-    TRUST_HIGH_CUTOFF,
     SolverConfig,
-    _floor,
-    linear_init,
     result_name,
     solve_problem,
 )
 from .uncertainty import TOLERANCE, analyse_batch, length_scales, residuals_and_jacobian
 
-__all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch", "lm_solve",
+__all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch",
            "padded_to", "prepare_problems", "problem_mesh", "solve_prepared"]
 
 AXIS = "problems"
@@ -452,95 +444,8 @@ def padded_to(prepared: Prepared, shapes: Shapes | None = None) -> Prepared:
 
 # ----------------------------------------------------------------------------- solving
 
-#: optimistix's ClassicalTrustRegion constants other than the high cutoff (solve.make_solver)
-_LOW_CUTOFF, _HIGH_CONSTANT, _LOW_CONSTANT = 0.01, 3.5, 0.25
-_SUCCESSFUL = int(optx.RESULTS.successful._value)
-_MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
-_NONFINITE = int(optx.RESULTS.nonfinite._value)
-
-
-def _lm_core(problem: Problem, theta0, config: SolverConfig):
-    """Levenberg-Marquardt as `solve.make_solver(config)` composes it in optimistix (damped
-    Newton steps with lambda = 1/step size through the normal equations and Cholesky,
-    ClassicalTrustRegion with high cutoff TRUST_HIGH_CUTOFF, Cauchy termination in the max
-    norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order.
-    In float64 it takes the same steps on noise-free targets; where the last steps are
-    decided at rounding level (noise, a model that cannot match the target) their number
-    can differ, the solution not (tests/test_batch.py). Its loop carries the residuals,
-    J^T J and J^T r of the accepted point, not the Jacobian, which under vmap is what the
-    batch's loop would otherwise copy and select every step."""
-    dtype = theta0.dtype
-    finfo = jnp.finfo(dtype)
-    eps = float(finfo.eps)
-    rtol, atol = max(config.rtol, 30 * eps), max(config.atol, 10 * eps)
-    floor = _floor(problem, dtype)
-    p = theta0.shape[0]
-
-    def stopped(s):
-        at_floor = s["rr"] <= floor
-        return s["terminate"] | (s["since"] >= STALL_STEPS) | \
-            ((s["since"] >= FLOOR_STALL_STEPS) & at_floor)
-
-    def running(s):
-        return ~stopped(s) & (s["result"] == _SUCCESSFUL) & (s["steps"] < config.max_steps)
-
-    def step(s):
-        # computed once and kept (XLA would otherwise re-evaluate the model in each fusion
-        # that reads the residuals), and one product gives J^T J, J^T r and r^T r
-        r_eval = jax.lax.optimization_barrier(residuals(s["y_eval"], problem))
-        both = jnp.concatenate([jacobian(s["y_eval"], problem), r_eval[:, None]], axis=1)
-        gram = both.T @ both
-        jtj_eval, jtr_eval, rr_eval = gram[:p, :p], gram[:p, p], gram[p, p]
-        d = s["y_eval"] - s["y"]
-        predicted = d @ s["jtr"] + 0.5 * d @ (s["jtj"] @ d)
-        change = 0.5 * rr_eval - 0.5 * s["rr"]
-        accept = (change <= _LOW_CUTOFF * predicted) | s["first"]
-        good = (change < TRUST_HIGH_CUTOFF * predicted) & (predicted < 0) & ~s["first"]
-        size = jnp.where(accept, jnp.where(good, _HIGH_CONSTANT, 1.0), _LOW_CONSTANT) * s["size"]
-        converged = (jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(s["y_eval"]))) < 1) & \
-            (jnp.max(jnp.abs(r_eval - s["r"]) / (atol + rtol * jnp.abs(r_eval))) < 1)
-        y = jnp.where(accept, s["y_eval"], s["y"])
-        jtj = jnp.where(accept, jtj_eval, s["jtj"])
-        jtr = jnp.where(accept, jtr_eval, s["jtr"])
-        positive = size > eps
-        damping = jnp.where(positive, 1 / jnp.where(positive, size, 1), finfo.max)
-        delta = jax.scipy.linalg.cho_solve(
-            jax.scipy.linalg.cho_factor(jtj + damping * jnp.eye(p, dtype=dtype)), jtr)
-        return {"y": y, "y_eval": y - delta, "r": jnp.where(accept, r_eval, s["r"]),
-                "rr": jnp.where(accept, rr_eval, s["rr"]),
-                "jtj": jtj, "jtr": jtr, "size": size.astype(dtype), "first": jnp.asarray(False),
-                "terminate": accept & converged, "since": jnp.where(accept, 0, s["since"] + 1),
-                "steps": s["steps"] + 1,
-                "result": jnp.where(jnp.all(jnp.isfinite(y)), _SUCCESSFUL, _NONFINITE)}
-
-    start = {"y": theta0, "y_eval": theta0, "r": jnp.zeros(problem.num_residuals, dtype),
-             "rr": jnp.zeros((), dtype),
-             "jtj": jnp.zeros((p, p), dtype), "jtr": jnp.zeros(p, dtype),
-             "size": jnp.asarray(1.0, dtype), "first": jnp.asarray(True),
-             "terminate": jnp.asarray(False), "since": jnp.asarray(0), "steps": jnp.asarray(0),
-             "result": jnp.asarray(_SUCCESSFUL)}
-    s = jax.lax.while_loop(running, step, start)
-    code = jnp.where((s["result"] == _SUCCESSFUL) & ~stopped(s), _MAX_STEPS, s["result"])
-    return s["y"], s["steps"], code
-
-
-def lm_solve(problem: Problem, theta0, config: SolverConfig):
-    """`solve.solve_problem` for config.solver "lm", with the lean loop `_lm_core` in place
-    of optimistix's: the same (theta, stats). Pure; vmap it over problems."""
-    if config.linear_init:
-        theta0 = linear_init(problem, theta0)
-    theta, steps, code = _lm_core(problem, theta0, config)
-    final_cost = cost(theta, problem)
-    finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
-    code = jnp.where(finite, code, _NONFINITE)
-    theta = jnp.where(finite, theta, theta0)
-    return theta, {"steps": steps, "result": code,
-                   "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
-
-
 def _solve_one(problem: Problem, theta0, config: SolverConfig):
-    solve = lm_solve if config.solver == "lm" else solve_problem
-    theta, stats = solve(problem, theta0, config)
+    theta, stats = solve_problem(problem, theta0, config)
     r, jac = residuals_and_jacobian(problem, theta)
     return {"theta": theta, "steps": stats["steps"], "result": stats["result"],
             "cost": stats["cost"], "start_cost": cost(theta0, problem), "r": r, "jac": jac}

@@ -21,7 +21,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .objective import Problem, _unit_residuals, cost, residuals, solver_residuals
+from .objective import Problem, _unit_residuals, cost, jacobian, residuals, solver_residuals
 from .params import apply
 from .params import LINEAR_FIELDS, POSITIVE_FLOOR, Layout, constrained, unconstrained
 
@@ -221,12 +221,110 @@ def solve_problem(problem: Problem, theta0: jax.Array, config: SolverConfig):
     ends non-finite returns the start instead (result says "nonfinite"), never NaN values.
     Pure and traceable: jit it, vmap it (see the module doc).
     """
+    if config.solver == "lm":
+        return lm_solve(problem, theta0, config)
+    return optimistix_solve(problem, theta0, config)
+
+
+def optimistix_solve(problem: Problem, theta0: jax.Array, config: SolverConfig):
+    """`solve_problem` through `optimistix.least_squares` with `make_solver(config)`, for
+    every solver, "lm" included (the reference that `lm_solve` is tested against)."""
     if config.linear_init:
         theta0 = linear_init(problem, theta0)
     theta, steps, code = _solve_full(problem, theta0, config)
     final_cost = cost(theta, problem)
     finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
     code = jnp.where(finite, code, optx.RESULTS.nonfinite._value)
+    theta = jnp.where(finite, theta, theta0)
+    return theta, {"steps": steps, "result": code,
+                   "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
+
+
+#: optimistix's ClassicalTrustRegion constants other than the high cutoff (solve.make_solver)
+_LOW_CUTOFF, _HIGH_CONSTANT, _LOW_CONSTANT = 0.01, 3.5, 0.25
+_SUCCESSFUL = int(optx.RESULTS.successful._value)
+_MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
+_NONFINITE = int(optx.RESULTS.nonfinite._value)
+
+
+def _lm_core(problem: Problem, theta0, config: SolverConfig):
+    """Levenberg-Marquardt as `solve.make_solver(config)` composes it in optimistix (damped
+    Newton steps with lambda = 1/step size through the normal equations and Cholesky,
+    ClassicalTrustRegion with high cutoff TRUST_HIGH_CUTOFF, Cauchy termination in the max
+    norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order.
+    In float64 it takes the same steps on noise-free targets; where the last steps are
+    decided at rounding level (noise, a model that cannot match the target) their number
+    can differ, the solution not (tests/test_batch.py). Its loop carries the residuals,
+    J^T J and J^T r of the accepted point, not the Jacobian, which under vmap is what the
+    batch's loop would otherwise copy and select every step."""
+    dtype = theta0.dtype
+    finfo = jnp.finfo(dtype)
+    eps = float(finfo.eps)
+    rtol, atol = max(config.rtol, 30 * eps), max(config.atol, 10 * eps)
+    floor = _floor(problem, dtype)
+    p = theta0.shape[0]
+
+    def stopped(s):
+        at_floor = s["rr"] <= floor
+        return s["terminate"] | (s["since"] >= STALL_STEPS) | \
+            ((s["since"] >= FLOOR_STALL_STEPS) & at_floor)
+
+    def running(s):
+        return ~stopped(s) & (s["result"] == _SUCCESSFUL) & (s["steps"] < config.max_steps)
+
+    def step(s):
+        # computed once and kept (XLA would otherwise re-evaluate the model in each fusion
+        # that reads the residuals), and one product gives J^T J, J^T r and r^T r
+        r_eval = jax.lax.optimization_barrier(residuals(s["y_eval"], problem))
+        both = jnp.concatenate([jacobian(s["y_eval"], problem), r_eval[:, None]], axis=1)
+        gram = both.T @ both
+        jtj_eval, jtr_eval, rr_eval = gram[:p, :p], gram[:p, p], gram[p, p]
+        d = s["y_eval"] - s["y"]
+        predicted = d @ s["jtr"] + 0.5 * d @ (s["jtj"] @ d)
+        change = 0.5 * rr_eval - 0.5 * s["rr"]
+        accept = (change <= _LOW_CUTOFF * predicted) | s["first"]
+        good = (change < TRUST_HIGH_CUTOFF * predicted) & (predicted < 0) & ~s["first"]
+        size = jnp.where(accept, jnp.where(good, _HIGH_CONSTANT, 1.0), _LOW_CONSTANT) * s["size"]
+        converged = (jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(s["y_eval"]))) < 1) & \
+            (jnp.max(jnp.abs(r_eval - s["r"]) / (atol + rtol * jnp.abs(r_eval))) < 1)
+        y = jnp.where(accept, s["y_eval"], s["y"])
+        jtj = jnp.where(accept, jtj_eval, s["jtj"])
+        jtr = jnp.where(accept, jtr_eval, s["jtr"])
+        positive = size > eps
+        damping = jnp.where(positive, 1 / jnp.where(positive, size, 1), finfo.max)
+        delta = jax.scipy.linalg.cho_solve(
+            jax.scipy.linalg.cho_factor(jtj + damping * jnp.eye(p, dtype=dtype)), jtr)
+        rr = jnp.where(accept, rr_eval, s["rr"])
+        if config.verbose:  # what optimistix's verbose hook reports (see progress_sink)
+            jax.debug.callback(_emit, 0.5 * rr_eval, 0.5 * rr, s["y_eval"], y, ordered=True)
+        return {"y": y, "y_eval": y - delta, "r": jnp.where(accept, r_eval, s["r"]),
+                "rr": rr,
+                "jtj": jtj, "jtr": jtr, "size": size.astype(dtype), "first": jnp.asarray(False),
+                "terminate": accept & converged, "since": jnp.where(accept, 0, s["since"] + 1),
+                "steps": s["steps"] + 1,
+                "result": jnp.where(jnp.all(jnp.isfinite(y)), _SUCCESSFUL, _NONFINITE)}
+
+    start = {"y": theta0, "y_eval": theta0, "r": jnp.zeros(problem.num_residuals, dtype),
+             "rr": jnp.zeros((), dtype),
+             "jtj": jnp.zeros((p, p), dtype), "jtr": jnp.zeros(p, dtype),
+             "size": jnp.asarray(1.0, dtype), "first": jnp.asarray(True),
+             "terminate": jnp.asarray(False), "since": jnp.asarray(0), "steps": jnp.asarray(0),
+             "result": jnp.asarray(_SUCCESSFUL)}
+    s = jax.lax.while_loop(running, step, start)
+    code = jnp.where((s["result"] == _SUCCESSFUL) & ~stopped(s), _MAX_STEPS, s["result"])
+    return s["y"], s["steps"], code
+
+
+def lm_solve(problem: Problem, theta0, config: SolverConfig):
+    """`solve_problem` for config.solver "lm", with the lean loop `_lm_core` in place of
+    optimistix's: the same (theta, stats). Pure; jit it, vmap it over problems (with
+    `config.verbose` off under vmap). `solve_problem` sends "lm" here."""
+    if config.linear_init:
+        theta0 = linear_init(problem, theta0)
+    theta, steps, code = _lm_core(problem, theta0, config)
+    final_cost = cost(theta, problem)
+    finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
+    code = jnp.where(finite, code, _NONFINITE)
     theta = jnp.where(finite, theta, theta0)
     return theta, {"steps": steps, "result": code,
                    "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}

@@ -351,8 +351,8 @@ def test_batched_report_equals_analyse_per_problem(tmp_path, x64):
 
 @pytest.mark.slow  # compiles both solvers vmapped in float64: ~60 s
 def test_lean_lm_takes_optimistix_steps(tmp_path, x64):
-    """`batch.lm_solve` (the batch's LM loop, which carries J^T J instead of J) takes the
-    steps of `solve.solve_problem` with optimistix's LM: in float64, under vmap over padded
+    """`solve.lm_solve` (the LM loop of `fitting.fit` and the batch, which carries J^T J
+    instead of J) takes the steps of optimistix's LM (`solve.optimistix_solve`): in float64, under vmap over padded
     problems, the same iteration counts and solutions on noise-free targets, and the same
     solutions on noisy ones (where the last steps, decided at rounding level by the Cauchy
     test, may differ in number)."""
@@ -360,11 +360,11 @@ def test_lean_lm_takes_optimistix_steps(tmp_path, x64):
     import jax.numpy as jnp
 
     from fitting import batch
-    from fitting.solve import solve_problem
+    from fitting.solve import lm_solve, optimistix_solve
 
     config = batch._config("lm", 100, 1e-10, 1e-12, True)
-    lean = jax.jit(jax.vmap(lambda p, t: batch.lm_solve(p, t, config)))
-    ref = jax.jit(jax.vmap(lambda p, t: solve_problem(p, t, config)))
+    lean = jax.jit(jax.vmap(lambda p, t: lm_solve(p, t, config)))
+    ref = jax.jit(jax.vmap(lambda p, t: optimistix_solve(p, t, config)))
     for noise in (0.0, 1e-3):
         starts, targets, masks = _mixed_problems(tmp_path / str(noise), noise=noise)
         prepared = batch.prepare_problems(starts, targets, "diffuse,specular,shininess",
