@@ -115,7 +115,10 @@ def _bin_pairs(screen, ok, width, height, margin, caps, tile):
     total = ends[-1]
 
     q = jnp.arange(caps.pairs, dtype=jnp.int32)
-    p = jnp.minimum(jnp.searchsorted(ends, q, side="right"), screen.shape[0] - 1).astype(jnp.int32)
+    # p = searchsorted(ends, q, side="right"), the number of ends <= q, as a cumulative
+    # histogram: one scatter of P ones and a cumsum (XLA's CPU binary search is a loop)
+    hist = jnp.zeros(caps.pairs + 1, jnp.int32).at[jnp.minimum(ends, caps.pairs)].add(1)
+    p = jnp.minimum(jnp.cumsum(hist[:-1]), screen.shape[0] - 1).astype(jnp.int32)
     local = q - (ends[p] - count[p])
     tile_id = (ty0[p] + local // span[p]) * ntx + tx0[p] + local % span[p]
     tile_id = jnp.where(q < total, tile_id, num_tiles)  # unused slots sort after every tile
@@ -218,8 +221,9 @@ def _select(screen, depth, ok, width, height, margin, thr2, k, soft, perspective
     tile_id, p, total, num_tiles = _bin_pairs(screen, ok, width, height, margin, caps, tile)
     tile_id, p = _sort_pairs(tile_id, p, num_tiles, num_pieces - 1)
     tiles = jnp.arange(num_tiles + 1, dtype=jnp.int32)
-    start = jnp.searchsorted(tile_id, tiles, side="left").astype(jnp.int32)
-    needed = jnp.searchsorted(tile_id, tiles, side="right").astype(jnp.int32) - start
+    # pairs per tile, and where each tile's run starts in the sorted list
+    needed = jnp.zeros(num_tiles + 1, jnp.int32).at[tile_id].add(1)
+    start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
     needed = needed.at[num_tiles].set(0)  # the padding tile
     count = jnp.minimum(needed, caps.per_tile)
     slot = jnp.arange(caps.per_tile, dtype=jnp.int32)

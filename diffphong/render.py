@@ -96,6 +96,8 @@ def _shade_jit(scene: Scene, fragments: Fragments):
 def _canonical_leaf(x):
     """Leaves as strongly typed float arrays, so that `eqx.tree_at(..., jnp.array(50.0))` or a
     Python float for a leaf changes a value, not the compiled function's signature."""
+    if isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and not x.weak_type:
+        return x  # already canonical (the common case: skip the conversions, ~1 ms a frame)
     if isinstance(x, (float, int)) and not isinstance(x, bool):
         return jnp.asarray(x, dtype=jnp.result_type(float))
     if isinstance(x, jax.core.Tracer) or hasattr(x, "dtype"):

@@ -20,6 +20,7 @@ FAMILIES = {
     "model": "model",
     "mitsuba": "mitsuba_side",
     "profile": "profile",
+    "ops": "ops",
     "fitting": "fitting_family",
     "mitsuba_fit": "mitsuba_fit",
 }

@@ -1,5 +1,5 @@
 """`diffphong bench [--quick] [--out DIR] [--only NAMES]`: speed against error, scaling,
-model-only-what-is-needed, Mitsuba side by side, the stage profile, fitting speed against
+model-only-what-is-needed, Mitsuba side by side, the stage and operation profiles, fitting speed against
 error per solver, and Mitsuba with Adam against our fitter; tables on stdout, Markdown, CSV
 and PNG plots in DIR."""
 
@@ -14,7 +14,7 @@ def add_arguments(p):
     p.add_argument("--out", default="bench_out", help="output folder (default bench_out/)")
     p.add_argument("--only", default="",
                    help="comma-separated families to run (default all): "
-                        "speed_error, scaling, model, mitsuba, profile, fitting, mitsuba_fit")
+                        "speed_error, scaling, model, mitsuba, profile, ops, fitting, mitsuba_fit")
 
 
 def run(args) -> int:
