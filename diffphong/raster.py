@@ -308,12 +308,16 @@ def rasterize_pieces(screen: Float[Array, "P 3 2"], depth: Float[Array, "P 3"],
     ids = jnp.where(found, ids, 0)
     xs, ys = pixel_centres_screen(width, height, screen.dtype)
     px, py = xs[None, :, None], ys[:, None, None]
-    # One gather of packed rows (one scatter-add in the backward pass), then every quantity
-    # as its own (H, W, K) array: XLA's CPU backend vectorizes those, not a minor axis of 3.
+    # One gather per column of the pieces' table, and every quantity as its own (H, W, K)
+    # array: XLA's CPU backend vectorizes those, not a minor axis of 3. Gathering whole rows
+    # and slicing them costs more: the transpose then rebuilds (H, W, K, 9) cotangent rows
+    # in one fusion with the derivative arithmetic, a loop over the minor axis that does not
+    # vectorize (49 ms of a 254 ms soft 256x256 forward+backward, BENCHMARKS.md); one
+    # scatter-add of scalars per column is cheaper.
     num = screen.shape[0]
     parts = [screen.reshape(num, 6), depth] + ([] if bary is None else [bary.reshape(num, 9)])
-    packed = jnp.concatenate(parts, -1)[ids]
-    c = [packed[..., i] for i in range(packed.shape[-1])]
+    table = jnp.concatenate(parts, -1)
+    c = [table[:, i][ids] for i in range(table.shape[1])]
     corners = [(c[0], c[1]), (c[2], c[3]), (c[4], c[5])]
     (ax, ay), (bx, by), (cx, cy) = corners
     area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
