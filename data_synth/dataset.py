@@ -109,6 +109,9 @@ def write_dataset(outdir: str | os.PathLike, count: int, seed: int,
 def _move_into(work: str, final: str) -> None:
     """Moves each entry of `work` into `final` (created if needed), replacing entries of the
     same name; the index goes last, so a dataset's index never points at missing scenes."""
+    from diffphong.atomic import check_stop
+
+    check_stop()  # an interrupt that Python dropped in a finalizer still stops the run here
     if not os.path.isdir(final):
         os.rename(work, final)
         return

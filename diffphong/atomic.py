@@ -18,7 +18,25 @@ from typing import IO, Any
 
 from .errors import DiffphongError
 
-__all__ = ["atomic_path", "atomic_write", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_write", "atomic_write_json", "atomic_write_text",
+           "check_stop", "request_stop"]
+
+_STOP = {"requested": False}
+
+
+def request_stop(requested: bool = True) -> None:
+    """Marks the run as interrupted (the command line's SIGTERM and SIGINT handlers do, before
+    raising KeyboardInterrupt), or clears the mark. The mark outlives the exception: Python
+    drops an exception raised while it runs a finalizer (a `__del__`, a weakref callback), so
+    a signal that lands there would otherwise let the run go on and publish its output."""
+    _STOP["requested"] = requested
+
+
+def check_stop() -> None:
+    """Raises KeyboardInterrupt if a stop was requested; called just before every rename that
+    publishes output, so an interrupted run never publishes, wherever the signal landed."""
+    if _STOP["requested"]:
+        raise KeyboardInterrupt
 
 
 def _output_folder(path: str | os.PathLike) -> str:
@@ -57,6 +75,7 @@ def _publish(temporary: str, path: str | os.PathLike) -> None:
         os.umask(umask)
         mode = 0o666 & ~umask
     os.chmod(temporary, mode)
+    check_stop()
     os.replace(temporary, path)
     _fsync_folder(os.path.dirname(os.path.abspath(os.fspath(path))))
 

@@ -67,6 +67,11 @@ def enable_compile_cache() -> None:
 def _terminate(signum, frame):
     # SIGTERM (a batch system's stop, `kill`) ends a run exactly like Ctrl-C: the atomic
     # writers then remove their temporary files and nothing half-written is left behind.
+    # The stop is also recorded: if the exception is dropped (Python ignores exceptions
+    # raised in finalizers), the next publishing rename raises it again (atomic.check_stop).
+    from .atomic import request_stop
+
+    request_stop()
     raise KeyboardInterrupt
 
 
@@ -81,16 +86,21 @@ def _install_signal_and_warning_handlers():
     import threading
     import warnings
 
+    from .atomic import request_stop
+
     previous_warning = warnings.showwarning
-    previous_term = None
+    previous = {}
+    request_stop(False)
     if threading.current_thread() is threading.main_thread():
-        previous_term = signal.signal(signal.SIGTERM, _terminate)
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            previous[signum] = signal.signal(signum, _terminate)
     warnings.showwarning = _one_line_warning
 
     def restore():
         warnings.showwarning = previous_warning
-        if previous_term is not None:
-            signal.signal(signal.SIGTERM, previous_term)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        request_stop(False)
 
     return restore
 

@@ -111,3 +111,46 @@ def test_bad_mode_is_refused(tmp_path):
         with atomic_write(tmp_path / "x", mode="a"):
             pass
     assert _listing(tmp_path) == []
+
+
+def test_a_requested_stop_blocks_publishing(tmp_path):
+    from diffphong.atomic import request_stop
+
+    path = tmp_path / "out.txt"
+    path.write_text("old")
+    request_stop()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            atomic_write_text(path, "new")
+    finally:
+        request_stop(False)
+    assert path.read_text() == "old" and sorted(os.listdir(tmp_path)) == ["out.txt"]
+    atomic_write_text(path, "new")
+    assert path.read_text() == "new"
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the point
+def test_sigterm_dropped_in_a_finalizer_still_stops_the_run(tmp_path):
+    """Python ignores an exception raised while it runs a finalizer, so a SIGTERM whose
+    handler runs inside a `__del__` does not unwind the run; the recorded stop makes the
+    next publishing rename raise it, so the output is not written."""
+    import gc
+    import signal
+
+    from diffphong.cli import _install_signal_and_warning_handlers
+
+    class Signals:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):  # the handler runs between these bytecodes, inside __del__
+                pass
+
+    restore = _install_signal_and_warning_handlers()
+    try:
+        Signals()  # freed at once: __del__ runs, its KeyboardInterrupt is dropped
+        gc.collect()
+        with pytest.raises(KeyboardInterrupt):
+            atomic_write_text(tmp_path / "out.txt", "published")
+    finally:
+        restore()
+    assert os.listdir(tmp_path) == []
