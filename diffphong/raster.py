@@ -30,8 +30,9 @@ from .numerics import safe_divide
 
 #: default tile side (pixels) of the binning stage
 TILE = 4
-#: pixels whose candidate tests run together in one step of the selection loop
-CHUNK_PIXELS = 4096
+#: pixels whose candidate tests run together in one step of the selection loop (16384: the
+#: 256x256 selection pass 5-12% faster than 4096 or 32768, hard and soft, measured side by side)
+CHUNK_PIXELS = 16384
 #: coverage below which a face takes no part in soft blending (SCENE_FORMAT.md)
 COVERAGE_MIN = 1e-4
 COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
