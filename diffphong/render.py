@@ -30,9 +30,7 @@ TRACE_COUNTS: Counter = Counter()
 _CAPACITY_CACHE: dict = {}
 
 
-def _pieces(scene: Scene, geometry: Geometry, caps: Capacities):
-    """Camera, clipping and culling: what the rasterizer draws (screen corners, view depths,
-    barycentrics in the original face or None when nothing is clipped, face, drawable)."""
+def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
     cam = scene.camera
     view = world_to_view(cam, geometry.vertices)[geometry.faces]  # (F, 3, 3)
     if caps.clip:
@@ -44,33 +42,21 @@ def _pieces(scene: Scene, geometry: Geometry, caps: Capacities):
     ok = pieces.valid & (jnp.abs(area) > MIN_AREA)
     if scene.cull_backfaces:
         ok = ok & (area > 0)
-    return (screen, pieces.view[..., 2], pieces.bary if caps.clip else None, pieces.face, ok,
-            crossing)
-
-
-def _raster_options(scene: Scene) -> dict:
     soft = scene.raster.mode == "soft"
-    return dict(width=scene.width, height=scene.height,
-                k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
-                perspective=scene.camera.projection == "perspective", sigma=scene.raster.sigma)
-
-
-def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
-    screen, depth, bary, face, ok, crossing = _pieces(scene, geometry, caps)
-    fragments, stats = rasterize_pieces(screen, depth, bary, face, ok, caps=caps,
-                                        **_raster_options(scene))
+    fragments, stats = rasterize_pieces(
+        screen, pieces.view[..., 2], pieces.bary if caps.clip else None, pieces.face, ok,
+        width=scene.width,
+        height=scene.height, k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
+        perspective=cam.projection == "perspective", sigma=scene.raster.sigma, caps=caps)
     return fragments, stats._replace(crossing=crossing)
 
 
-def _blend(scene: Scene, fragments: Fragments, colours: Array) -> Array:
+def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
+    colours = shade(scene, geometry, fragments)
     if scene.raster.mode == "soft":
         return blend_soft(fragments, colours, scene.background, scene.raster.sigma,
                           scene.raster.gamma, scene.camera.near, scene.camera.far)
     return blend_hard(fragments, colours, scene.background)
-
-
-def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
-    return _blend(scene, fragments, shade(scene, geometry, fragments))
 
 
 @eqx.filter_jit
@@ -147,17 +133,28 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         caps = capacities_for(stats, caps, k)
 
 
+def _host_views(scene: Scene):
+    """Per object, its faces' corners in view space (F, 3, 3): x, y and depth along the
+    camera's forward axis, in NumPy float64 from a concrete scene (camera.world_to_view on
+    the host, for the decisions taken before tracing)."""
+    cam = scene.camera
+    eye, target, up = (np.asarray(x, np.float64) for x in (cam.eye, cam.target, cam.up))
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, up)
+    r = r / np.linalg.norm(r)
+    u = np.cross(r, f)
+    for obj in scene.objects:
+        d = np.asarray(obj.mesh.vertices, np.float64) - eye
+        yield np.stack([d @ r, d @ u, d @ f], -1)[obj.mesh.faces.array]
+
+
 def _crosses_near_or_far(scene: Scene) -> bool:
     """Whether any face of the (concrete) scene crosses the near or far plane (NumPy, before
     tracing: a scene that needs no clipping compiles without it)."""
-    cam = scene.camera
-    eye, target, up = (np.asarray(x, np.float64) for x in (cam.eye, cam.target, cam.up))
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    near, far = float(cam.near), float(cam.far)
+    near, far = float(scene.camera.near), float(scene.camera.far)
     slack = 1e-5 * max(1.0, abs(far))  # float32 rounding of the traced depths
-    for obj in scene.objects:
-        depth = (np.asarray(obj.mesh.vertices, np.float64) - eye) @ forward
-        d = depth[obj.mesh.faces.array]
+    for view in _host_views(scene):
+        d = view[..., 2]
         lo, hi = d.min(1), d.max(1)
         outside = (hi < near - slack) | (lo > far + slack)
         inside = (lo >= near + slack) & (hi <= far - slack)
@@ -174,11 +171,6 @@ def _binning_needs(scene: Scene) -> RasterStats:
     structure compiles once; rounding differences from the traced float32 values are
     covered by the headroom of `capacities_for` and, failing that, by the retry."""
     cam = scene.camera
-    eye, target, up = (np.asarray(x, np.float64) for x in (cam.eye, cam.target, cam.up))
-    f = (target - eye) / np.linalg.norm(target - eye)
-    r = np.cross(f, up)
-    r = r / np.linalg.norm(r)
-    u = np.cross(r, f)
     width, height, tile = scene.width, scene.height, TILE
     ntx, nty = -(-width // tile), -(-height // tile)
     soft = scene.raster.mode == "soft"
@@ -187,9 +179,7 @@ def _binning_needs(scene: Scene) -> RasterStats:
     near, far = float(cam.near), float(cam.far)
     hist = np.zeros((nty + 1, ntx + 1), np.int64)
     pairs = 0
-    for obj in scene.objects:
-        d = np.asarray(obj.mesh.vertices, np.float64) - eye
-        view = np.stack([d @ r, d @ u, d @ f], -1)[obj.mesh.faces.array]  # (F, 3, 3)
+    for view in _host_views(scene):
         depth = view[..., 2]
         inside = (depth.min(1) >= near) & (depth.max(1) <= far)
         if cam.projection == "perspective":
