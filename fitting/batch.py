@@ -278,9 +278,10 @@ def _rasterize_group(scenes: Sequence[Scene]):
     key = _capacity_key(first)
     caps = _CAPACITIES.get(key)
     if caps is None:
-        _, sized = _RENDER._run_binned(_RENDER._rasterize_jit, first, None)
-        _, stats = _RENDER._rasterize_jit(first, sized)
-        caps = capacities_for(stats, Capacities(1, 1, sized.tile, sized.clip), 1)
+        if _RENDER._crosses_near_or_far(first):  # clipped pieces: what a render of it settles on
+            caps = _RENDER._run_binned(_RENDER._rasterize_jit, first, None)[1]
+        else:  # its exact needs, counted on the host (no rasterization)
+            caps = capacities_for(_RENDER._binning_needs(first), Capacities(1, 1, clip=False), 1)
     stacked = _stack_scenes(scenes)
     while True:
         out = jax.device_get(_raster_pixels(stacked, caps))
