@@ -33,17 +33,13 @@ TOLERANCE = 1e-3
 _MEMBER = 0.2
 
 
-def _length_scale(problem: Problem, layout: Layout, x: np.ndarray) -> np.ndarray:
-    """Per theta entry: |x| for positive parameters, a distance for positions."""
+def _length_scale(problem: Problem, layout: Layout, theta) -> np.ndarray:
+    """Per theta entry: |x| for positive parameters, a distance for positions
+    (`length_scales` for one problem)."""
     scene = problem.scenes[0]
     centre = np.mean(np.concatenate([np.asarray(o.mesh.vertices) for o in scene.objects]), 0)
-    scale = np.abs(x).copy()
-    for u in layout.units:
-        if not u.log:
-            p = x[u.offset:u.offset + u.size]
-            ref = np.asarray(scene.camera.target) if u.kind == "camera" else centre
-            scale[u.offset:u.offset + u.size] = max(np.linalg.norm(p - ref), 1e-12)
-    return scale
+    return length_scales(layout, np.asarray(theta)[None], centre[None],
+                         np.asarray(scene.camera.target)[None])[0]
 
 
 def _words(keys: list[str], labels: list[str], layout: Layout) -> str:
@@ -78,13 +74,12 @@ def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -
         r, jac = residuals_and_jacobian(problem, theta)
     jac = np.asarray(jac, np.float64)   # dr/dtheta
     r = np.asarray(r, np.float64)
-    x = np.asarray(constrained(layout, theta), np.float64)
     jac_x = jac / np.asarray(dx_dtheta(layout, theta), np.float64)        # dr/dx
     n, p = jac.shape
     model = np.concatenate([np.ravel(np.asarray(v.target * v.sqrt_weight)) for v in problem.views]) + r
     norm = max(float(np.linalg.norm(model)), 1e-300)
     sigma2 = float(r @ r) / max(n - p, 1)
-    rel = jac_x * _length_scale(problem, layout, x)
+    rel = jac_x * _length_scale(problem, layout, theta)
     _, s, vt = np.linalg.svd(rel, full_matrices=False)
     return _summary(layout, s, vt, norm, sigma2, jac_x.T @ jac_x, n, tol, jac_x)
 
