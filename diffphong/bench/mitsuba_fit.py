@@ -83,23 +83,13 @@ def time_to(seconds, errors, threshold: float) -> tuple[float, int] | None:
 
 
 def mitsuba_scene(mi, ply_path: str, side: int, spp: int):
-    """Our sphere scene in Mitsuba: `direct` integrator (the one whose attached derivatives
-    reach the point light's position; `prb` is detached there and `direct_projective` only
-    differentiates geometry), a point light, a diffuse BSDF at the truth."""
-    from .mitsuba_side import _look_at
+    """Our sphere scene in Mitsuba at the truth (`mitsuba_side.mitsuba_scene`, whose light and
+    reflectance are TRUTH_LIGHT, MITSUBA_INTENSITY and TRUTH_DIFFUSE) with the `direct`
+    integrator: the one whose attached derivatives reach the point light's position (`prb`
+    is detached there and `direct_projective` only differentiates geometry)."""
+    from . import mitsuba_side
 
-    return mi.load_dict({
-        "type": "scene", "integrator": {"type": "direct"},
-        "sensor": {"type": "perspective", "fov": 45.0, "fov_axis": "y", "to_world": _look_at(mi),
-                   "film": {"type": "hdrfilm", "width": side, "height": side,
-                            "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-                   "sampler": {"type": "independent", "sample_count": spp}},
-        "light": {"type": "point", "position": list(TRUTH_LIGHT),
-                  "intensity": {"type": "rgb", "value": [MITSUBA_INTENSITY] * 3}},
-        "mesh": {"type": "ply", "filename": ply_path,
-                 "bsdf": {"type": "diffuse",
-                          "reflectance": {"type": "rgb", "value": list(TRUTH_DIFFUSE)}}},
-    })
+    return mitsuba_side.mitsuba_scene(mi, ply_path, side, "direct", spp)
 
 
 def _set(mi, params, x):

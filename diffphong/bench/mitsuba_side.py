@@ -46,14 +46,16 @@ def _look_at(mi):
         return t.look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
 
 
-def mitsuba_scene(mi, ply_path: str, side: int, integrator: str):
+def mitsuba_scene(mi, ply_path: str, side: int, integrator: str, spp: int = 1):
+    """The peers' sphere scene in Mitsuba: camera at distance 3, 45 degree fov, one point
+    light at (2, 2, 3), a diffuse BSDF of reflectance (0.7, 0.5, 0.3), `spp` samples a pixel."""
     return mi.load_dict({
         "type": "scene", "integrator": {"type": integrator},
         "sensor": {"type": "perspective", "fov": 45.0, "fov_axis": "y",
                    "to_world": _look_at(mi),
                    "film": {"type": "hdrfilm", "width": side, "height": side,
                             "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-                   "sampler": {"type": "independent", "sample_count": 1}},
+                   "sampler": {"type": "independent", "sample_count": spp}},
         "light": {"type": "point", "position": [2.0, 2.0, 3.0],
                   "intensity": {"type": "rgb", "value": [10.0, 10.0, 10.0]}},
         "mesh": {"type": "ply", "filename": ply_path,
