@@ -21,9 +21,9 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .linalg import PlainCholesky, normal_lstsq, spd_solve
 from .objective import Problem, _unit_residuals, cost, jacobian, residuals, solver_residuals
-from .params import apply
-from .params import LINEAR_FIELDS, POSITIVE_FLOOR, Layout, constrained, unconstrained
+from .params import LINEAR_FIELDS, POSITIVE_FLOOR, Layout, apply, constrained, unconstrained
 
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
 #: optimistix's result names, indexed by their integer codes (stats["result"])
@@ -89,7 +89,8 @@ class GaussNewtonFamily(optx.AbstractGaussNewton):
 
 def make_solver(config: SolverConfig, dtype=None, floor=0.0):
     """The optimistix solver of `config`. The Gauss-Newton family solves its linear systems
-    through the normal equations (J^T J is P x P for P free numbers): lineax's QR of the tall
+    through the normal equations (J^T J is P x P for P free numbers), factored by
+    `fitting.linalg.PlainCholesky` (no LAPACK call: see that module): lineax's QR of the tall
     Jacobian costs 10-40 times more per step here. Cholesky, not SVD: lineax's SVD drops
     singular values below eps * P of the largest, and J^T J of an ordinary 11-parameter
     fit in float32 has some (Gauss-Newton then stalls far from the solution).
@@ -103,13 +104,13 @@ def make_solver(config: SolverConfig, dtype=None, floor=0.0):
     if config.solver == "bfgs":
         return optx.BFGS(rtol, atol, verbose=verbose)
     if config.solver == "lm":
-        descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(PlainCholesky()))
         search = optx.ClassicalTrustRegion(high_cutoff=TRUST_HIGH_CUTOFF)
     elif config.solver == "gauss-newton":
-        descent = optx.NewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        descent = optx.NewtonDescent(linear_solver=lx.Normal(PlainCholesky()))
         search = optx.BacktrackingArmijo()
     elif config.solver == "dogleg":
-        descent = optx.DoglegDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        descent = optx.DoglegDescent(linear_solver=lx.Normal(PlainCholesky()))
         search = optx.ClassicalTrustRegion(high_cutoff=TRUST_HIGH_CUTOFF)
     else:
         raise ValueError(f"solver {config.solver!r} is not one of {', '.join(SOLVERS)}")
@@ -182,7 +183,7 @@ def linear_init(problem: Problem, theta: jax.Array) -> jax.Array:
     a = jnp.concatenate(cols, axis=1)
     c0 = x0[idx]
     b = residuals(theta, problem) - a @ c0
-    c, *_ = jnp.linalg.lstsq(a, -b)
+    c = normal_lstsq(a, -b)  # not jnp.linalg.lstsq: see fitting.linalg
     c = jnp.where(jnp.isfinite(c) & (c > POSITIVE_FLOOR), c, c0)
     return unconstrained(layout, x0.at[idx].set(c))
 
@@ -249,7 +250,8 @@ _NONFINITE = int(optx.RESULTS.nonfinite._value)
 
 def _lm_core(problem: Problem, theta0, config: SolverConfig):
     """Levenberg-Marquardt as `solve.make_solver(config)` composes it in optimistix (damped
-    Newton steps with lambda = 1/step size through the normal equations and Cholesky,
+    Newton steps with lambda = 1/step size through the normal equations and Cholesky
+    (`fitting.linalg.spd_solve`, in plain XLA operations),
     ClassicalTrustRegion with high cutoff TRUST_HIGH_CUTOFF, Cauchy termination in the max
     norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order.
     In float64 it takes the same steps on noise-free targets; where the last steps are
@@ -292,8 +294,7 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
         jtr = jnp.where(accept, jtr_eval, s["jtr"])
         positive = size > eps
         damping = jnp.where(positive, 1 / jnp.where(positive, size, 1), finfo.max)
-        delta = jax.scipy.linalg.cho_solve(
-            jax.scipy.linalg.cho_factor(jtj + damping * jnp.eye(p, dtype=dtype)), jtr)
+        delta = spd_solve(jtj + damping * jnp.eye(p, dtype=dtype), jtr)  # see fitting.linalg
         rr = jnp.where(accept, rr_eval, s["rr"])
         if config.verbose:  # what optimistix's verbose hook reports (see progress_sink)
             jax.debug.callback(_emit, 0.5 * rr_eval, 0.5 * rr, s["y_eval"], y, ordered=True)
