@@ -18,7 +18,7 @@ def test_op_names_are_read_from_hlo_metadata():
 
 
 def test_quick_profile_adds_up():
-    summary, table = ops.run(quick=True)
+    summary, table, hard_summary, hard_table = ops.run(quick=True)
     phases = dict(zip(summary.column("phase"), summary.column("ms per frame")))
     busy = phases.pop("all operations (both cores, summed)")
     wall = phases.pop("wall time per frame")
@@ -31,3 +31,14 @@ def test_quick_profile_adds_up():
     # the expensive operations are matched to the JAX code that made them
     assert sum(1 for name in table.column("JAX op") if name) >= ops.TOP // 2
     assert abs(sum(table.column("share of op time")) - sum(times) / busy) < 1e-9
+    # the hard forward: no backward part, the same bookkeeping, and the counts add up
+    hard = dict(zip(hard_summary.column("phase"), hard_summary.column("ms per frame")))
+    busy = hard.pop("all operations (both cores, summed)")
+    assert hard.pop("wall time per frame") > 0
+    runs = hard.pop("operation runs per frame (count)")
+    small = hard.pop("in operations under 0.1 ms a frame")
+    assert "backward" not in hard and hard["forward"] > 0
+    assert abs(sum(hard.values()) - busy) < 1e-6 * busy
+    assert runs >= sum(hard_table.column("runs per frame")) >= ops.TOP
+    assert 0 <= small <= busy
+    assert hard_table.name == "profile_hard_ops" and hard_summary.name == "profile_hard_phases"

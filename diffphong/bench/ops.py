@@ -1,11 +1,14 @@
-"""Where the time of a soft forward+backward goes, XLA operation by operation.
+"""Where the time of a frame goes, XLA operation by operation: the soft forward+backward and
+the hard forward that the Mitsuba comparison times (`mitsuba_side`).
 
-The 256x256, 20,480-face, K=8 soft frame's gradient (with respect to every leaf, as in the
-Mitsuba comparison) is compiled once, then run under `jax.profiler.trace`; the trace's
-per-operation events are summed per XLA operation and matched to the JAX operation that
-produced each (the `op_name` metadata of the compiled HLO). Forward operations are the
-`jvp(...)` part, backward ones the `transpose(jvp(...))` part; the selection pass is the
-`while` loop of `raster._select` (forward only, no gradient).
+Each frame (256x256, 20,480 faces; soft with K=8 and the gradient with respect to every
+leaf, as in the Mitsuba comparison) is compiled once, then run under `jax.profiler.trace`;
+the trace's per-operation events are summed per XLA operation and matched to the JAX
+operation that produced each (the `op_name` metadata of the compiled HLO). Forward
+operations are the `jvp(...)` part, backward ones the `transpose(jvp(...))` part; the
+selection pass is the `while` loop of `raster._select` (forward only, no gradient). The
+hard table also counts the operations a frame runs: a hard frame is many small operations,
+so their number, not any one of them, is what its time is made of.
 """
 
 from __future__ import annotations
@@ -41,15 +44,19 @@ def _phase(op_name: str) -> str:
     return "forward" if op_name else "other"
 
 
-def op_profile(scene, repeats: int = 3) -> tuple[dict, list[tuple[str, float, int, str]], float]:
+def op_profile(scene, repeats: int = 3, *, backward: bool = True
+               ) -> tuple[dict, list[tuple[str, float, int, str]], float]:
     """(milliseconds per phase, [(operation, ms per call, events per call, op_name)] sorted by
-    time, wall ms per call) of the scene's forward+backward, from one profiler trace."""
+    time, wall ms per call) of the scene's forward+backward (`backward`) or forward render,
+    from one profiler trace."""
     import equinox as eqx
     import jax
 
-    grad = loss_grad(scene)
+    from ..render import render
+
+    fn = loss_grad(scene) if backward else render
     params, static = eqx.partition(scene, eqx.is_array)
-    compiled = jax.jit(lambda p: grad(eqx.combine(p, static))).lower(params).compile()
+    compiled = jax.jit(lambda p: fn(eqx.combine(p, static))).lower(params).compile()
     names = _op_names(compiled.as_text())
     run = lambda: jax.tree_util.tree_leaves(compiled(params))
     wall = 1e3 * time_call(run, repeats)["median"]
@@ -75,25 +82,40 @@ def op_profile(scene, repeats: int = 3) -> tuple[dict, list[tuple[str, float, in
     return dict(phases), rows, wall
 
 
-def run(quick: bool) -> list[Table]:
-    sub, side = (3, 64) if quick else (5, 256)
-    scene = sphere_scene(sub, side, side, mode="soft", k=8)
-    phases, rows, wall = op_profile(scene, 2 if quick else 3)
+NOTE = ("op times are summed over the operations' trace events (jax.profiler) and divided "
+        "by the frames traced; XLA runs some on both cores, so the sum can exceed the wall "
+        "time; the JAX op is the op_name metadata of the compiled HLO")
+
+
+def _tables(prefix: str, title: str, phases: dict, rows: list, wall: float) -> list[Table]:
     busy = sum(phases.values())
-    ops = Table("profile_ops", f"Soft forward+backward, XLA operation by operation "
-                f"({side}x{side}, {scene.num_faces} faces, K=8)",
+    ops = Table(f"{prefix}_ops", f"{title}, XLA operation by operation",
                 ["operation", "ms per frame", "runs per frame", "share of op time", "JAX op"])
     for op, ms, n, name in rows[:TOP]:
         ops.add(op, ms, n, ms / busy, name[-90:])
-    summary = Table("profile_phases", "Soft forward+backward by phase (same trace)",
+    summary = Table(f"{prefix}_phases", f"{title}, by phase (same trace)",
                     ["phase", "ms per frame", "share of op time"])
     for phase, ms in sorted(phases.items(), key=lambda kv: -kv[1]):
         summary.add(phase, ms, ms / busy)
     summary.add("all operations (both cores, summed)", busy, 1.0)
     summary.add("wall time per frame", wall, None)
-    note = ("op times are summed over the operations' trace events (jax.profiler) and divided "
-            "by the frames traced; XLA runs some on both cores, so the sum can exceed the wall "
-            "time; the JAX op is the op_name metadata of the compiled HLO")
-    ops.notes.append(note)
-    summary.notes.append(note)
+    ops.notes.append(NOTE)
+    summary.notes.append(NOTE)
     return [summary, ops]
+
+
+def run(quick: bool) -> list[Table]:
+    sub, side = (3, 64) if quick else (5, 256)
+    repeats = 2 if quick else 3
+    soft = sphere_scene(sub, side, side, mode="soft", k=8)
+    tables = _tables("profile", f"Soft forward+backward ({side}x{side}, {soft.num_faces} "
+                     "faces, K=8)", *op_profile(soft, repeats))
+    hard = sphere_scene(sub, side, side, mode="hard")
+    phases, rows, wall = op_profile(hard, repeats, backward=False)
+    hard_tables = _tables("profile_hard", f"Hard forward ({side}x{side}, {hard.num_faces} "
+                          "faces)", phases, rows, wall)
+    summary = hard_tables[0]
+    small = sum(ms for _, ms, _, _ in rows if ms < 0.1)
+    summary.add("operation runs per frame (count)", sum(n for _, _, n, _ in rows), None)
+    summary.add("in operations under 0.1 ms a frame", small, small / sum(phases.values()))
+    return tables + hard_tables
