@@ -76,12 +76,27 @@ def test_bench_rejects_unknown_family(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_bench_quick_runs_every_family(tmp_path):
+def test_bench_quick_families_without_a_test_of_their_own(tmp_path):
+    """speed_error, scaling (a fresh process per row) and profile end to end through the
+    command line. The other families have their own tests: model above, ops in
+    test_bench_ops.py, fitting in test_bench_fitting.py, mitsuba_fit in
+    test_bench_mitsuba_fit.py (mitsuba is skipped there without Mitsuba installed)."""
     from diffphong.cli import main
 
     out = tmp_path / "bench"
-    assert main(["--no-compile-cache", "bench", "--quick", "--out", str(out)]) == 0
-    for name in ("speed_error", "scaling_faces", "scaling_pixels", "compile", "model"):
+    assert main(["--no-compile-cache", "bench", "--quick", "--only",
+                 "speed_error,scaling,profile", "--out", str(out)]) == 0
+    md = (out / "bench.md").read_text()
+    counts = {"scaling_faces": 4, "scaling_pixels": 4, "compile": 4}  # 2 cases x hard, soft
+    for name in ("speed_error", "scaling_faces", "scaling_pixels", "compile", "profile"):
         rows = list(csv.reader(io.StringIO((out / f"{name}.csv").read_text())))
         assert len(rows) > 1, name
+        if name in counts:
+            assert len(rows) - 1 == counts[name], name
+            errors = [r[rows[0].index("error")] for r in rows[1:]]
+            assert errors == [""] * counts[name], errors  # every worker process ran
+        # every table is in bench.md with the same header
+        assert "| " + " | ".join(rows[0]) + " |" in md, name
+    assert {r[0] for r in csv.reader(io.StringIO((out / "profile.csv").read_text()))} >= \
+        {"hard", "soft"}
     assert (out / "speed_error.png").stat().st_size > 1000
