@@ -6,10 +6,10 @@ block a pool thread until the pieces are done. With several CPU devices in one p
 (`--xla_force_host_platform_device_count`, `jax_num_cpu_devices`) each device's program runs
 on a thread of that same pool; once every pool thread is blocked that way, the pieces they
 wait for never run. `fitting.batch` under `vmap` on 2 CPU devices hung like this (jax 0.10.1,
-2-core machine: geqrf/gesdd of a 5-problem batch of 1728x9 matrices, potrf of 128 30x30
+2-core machine: geqrf/gesdd of a batch of 6 (5 problems padded) 1728x9 matrices, potrf of 128 30x30
 matrices per device; a batch of one per device, or 32 11x11, ran). The systems here are
 p x p with p the number of free parameters (11 for a material and a light), so an
-unblocked Cholesky in vector operations costs nothing next to the render of a step, and
+unblocked Cholesky in vector operations costs little next to the render of a step, and
 batches under `vmap` into the same operations for every problem.
 """
 
@@ -29,7 +29,7 @@ def _factor(a: jax.Array, columns: int) -> jax.Array:
     unblocked left-looking order (dpotf2): column j is a[:, j] - L[:, :j] L[j, :j],
     scaled by the square root of its diagonal entry. NaN where `a` is not positive
     definite (as `jax.scipy.linalg.cho_factor` gives it). A fori_loop: unrolled, the
-    factor of 11 unknowns compiled 5-10 times slower and ran no faster under vmap."""
+    solve of 11 unknowns compiled 3-8 times slower and ran slower under vmap."""
     rows = jnp.arange(a.shape[0])
 
     def column(j, low):
