@@ -5,12 +5,12 @@ LAPACK custom calls, which split a batch of matrices over XLA's intra-op thread 
 block a pool thread until the pieces are done. With several CPU devices in one process
 (`--xla_force_host_platform_device_count`, `jax_num_cpu_devices`) each device's program runs
 on a thread of that same pool; once every pool thread is blocked that way, the pieces they
-wait for never run. `fitting.batch` under `vmap` on 2 CPU devices hung like this (jax 0.10.1,
-2-core machine: geqrf/gesdd of a batch of 6 (5 problems padded) 1728x9 matrices, potrf of 128 30x30
-matrices per device; a batch of one per device, or 32 11x11, ran). The systems here are
-p x p with p the number of free parameters (11 for a material and a light), so an
-unblocked Cholesky in vector operations costs little next to the render of a step, and
-batches under `vmap` into the same operations for every problem.
+wait for never run. `fitting.batch` under `vmap` on 2 CPU devices hung like this (jax
+0.10.1, 2-core machine: geqrf/gesdd of a batch of 6 (5 problems padded) 1728x9 matrices,
+potrf of 128 30x30 matrices per device; a batch of one per device, or 32 11x11, ran). The
+systems here are p x p with p the number of free parameters (11 for a material and a
+light), so an unblocked Cholesky in vector operations costs little next to the render of a
+step, and batches under `vmap` into the same operations for every problem.
 """
 
 from __future__ import annotations
@@ -97,6 +97,8 @@ class PlainCholesky(lx.Cholesky):
         matrix = operator.as_matrix()
         if matrix.shape[0] != matrix.shape[1]:
             raise ValueError("PlainCholesky needs a square operator")
+        # the state has lineax.Cholesky's shape (matrix, is-negative-definite flag), so that
+        # its transpose and conj apply unchanged; the flag is always False here
         return matrix, eqxi.Static(False)
 
     def compute(self, state, vector, options):

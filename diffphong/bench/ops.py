@@ -7,8 +7,8 @@ the trace's per-operation events are summed per XLA operation and matched to the
 operation that produced each (the `op_name` metadata of the compiled HLO). Forward
 operations are the `jvp(...)` part, backward ones the `transpose(jvp(...))` part; the
 selection pass is the `while` loop of `raster._select` (forward only, no gradient). The
-hard table also counts the operations a frame runs: a hard frame is many small operations,
-so their number, not any one of them, is what its time is made of.
+hard summary also counts the operation runs per frame and the time in operations under
+0.1 ms, which tell a frame made of many tiny operations from one of a few large ones.
 """
 
 from __future__ import annotations
