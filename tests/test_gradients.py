@@ -217,7 +217,9 @@ def test_hard_masks_edge_crossings(x64, scene_files):
 
 @pytest.mark.slow
 def test_detects_a_wrong_gradient(x64, scene_files):
-    """A loss whose custom derivative is off by 10% fails the check."""
+    """A loss whose custom derivative is off by 10% fails the check, and the same loss with its
+    true derivative passes. Reverse mode only (a wrong JVP reaches jax.grad through its
+    transpose): each gradcheck then compiles one gradient, not a gradient and a JVP."""
     import jax.numpy as jnp
 
     @jax.custom_jvp
@@ -230,7 +232,8 @@ def test_detects_a_wrong_gradient(x64, scene_files):
         return wrong(image), 1.1 * jnp.sum(2 * image * t)
 
     scene = diffphong.load_scene(scene_files[FAST])
-    bad = gradcheck(scene, loss=wrong, params=["diffuse", "eye"])
+    bad = gradcheck(scene, loss=wrong, params=["diffuse", "eye"], mode="reverse")
     assert len(bad.failures) == len(bad.rows) == 6
-    good = gradcheck(scene, loss=lambda image: jnp.sum(image * image), params=["diffuse", "eye"])
+    good = gradcheck(scene, loss=lambda image: jnp.sum(image * image), params=["diffuse", "eye"],
+                     mode="reverse")
     assert good.ok, "\n" + good.table()
