@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from diffphong.bench import common
-from diffphong.bench.common import Table, fmt, time_call
+from diffphong.bench.common import Table, fmt, round_ratios, time_call, time_interleaved
 from diffphong.bench.speed_error import pareto
 
 
@@ -20,6 +20,31 @@ def test_time_call_reports_the_measured_intervals(monkeypatch):
     assert len(calls) == 5
     assert result["times"] == [0.5, 0.25, 1.0]
     assert result["median"] == 0.5 and result["min"] == 0.25
+
+
+def test_time_interleaved_rotates_the_order_and_times_each_call(monkeypatch):
+    """Each call advances a fake clock by its own duration (a: 1 s, b: 3 s, c: 4 s, d: 8 s
+    in round 2, a slow spell); the order of the calls rotates from round to round."""
+    now = [0.0]
+    monkeypatch.setattr(common, "clock", lambda: now[0])
+    order = []
+
+    def call(name, seconds):
+        def fn():
+            order.append(name)
+            now[0] += seconds(len([n for n in order if n == name]))
+        return fn
+
+    fns = {"a": call("a", lambda n: 1.0), "b": call("b", lambda n: 3.0),
+           "c": call("c", lambda n: 8.0 if n == 3 else 4.0)}  # the 3rd call of c is round 2
+    result = time_interleaved(fns, repeats=3, warmup=1)
+    assert order == ["a", "b", "c",  # warm-up
+                     "a", "b", "c", "b", "c", "a", "c", "a", "b"]
+    assert result["a"]["times"] == [1.0, 1.0, 1.0]
+    assert result["c"]["times"] == [4.0, 8.0, 4.0]
+    assert result["c"]["median"] == 4.0 and result["c"]["min"] == 4.0
+    # per-round ratios c / b: 4/3, 8/3, 4/3 -> quartiles by linear interpolation
+    assert round_ratios(result["c"], result["b"]) == pytest.approx((4 / 3, 4 / 3, 2.0))
 
 
 def _parse_markdown(text):

@@ -40,6 +40,32 @@ def time_call(fn, repeats: int = 5, warmup: int = 1) -> dict:
     return {"median": float(np.median(times)), "min": float(np.min(times)), "times": times}
 
 
+def time_interleaved(fns: dict, repeats: int = 5, warmup: int = 1) -> dict:
+    """Wall times (seconds) of several calls measured side by side: after `warmup` calls of
+    each, every round times each function once, the order rotating from round to round, so
+    that a slow spell of a shared machine falls on all of them alike instead of on whichever
+    was being timed then. Returns, per name, the median, min and all times (round order)."""
+    names = list(fns)
+    for name in names:
+        for _ in range(warmup):
+            block(fns[name]())
+    times = {name: [] for name in names}
+    for r in range(repeats):
+        for i in range(len(names)):
+            name = names[(r + i) % len(names)]
+            start = clock()
+            block(fns[name]())
+            times[name].append(clock() - start)
+    return {name: {"median": float(np.median(t)), "min": float(np.min(t)), "times": t}
+            for name, t in times.items()}
+
+
+def round_ratios(a: dict, b: dict) -> tuple[float, float, float]:
+    """Quartiles (25, 50, 75%) of the per-round ratios a / b of two `time_interleaved` entries."""
+    ratios = np.asarray(a["times"]) / np.asarray(b["times"])
+    return tuple(float(q) for q in np.percentile(ratios, [25, 50, 75]))
+
+
 # ----------------------------------------------------------------------------- scenes
 
 SUBDIVISIONS = {1280: 3, 5120: 4, 20480: 5, 81920: 6, 327680: 7, 1310720: 8}

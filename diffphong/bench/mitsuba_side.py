@@ -12,7 +12,8 @@ import tempfile
 
 import numpy as np
 
-from .common import Table, loss_grad, sphere_mesh, sphere_scene, time_call
+from .common import (Table, loss_grad, round_ratios, sphere_mesh, sphere_scene,
+                     time_interleaved)
 
 _LLVM_GLOBS = ["/usr/lib/x86_64-linux-gnu/libLLVM-1*.so*", "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
                "/usr/lib/llvm-*/lib/libLLVM*.so*"]
@@ -64,7 +65,9 @@ def mitsuba_scene(mi, ply_path: str, side: int, integrator: str, spp: int = 1):
     })
 
 
-def _mitsuba_times(mi, dr, ply, side, repeats):
+def _mitsuba_calls(mi, dr, ply, side):
+    """Mitsuba's forward (`direct`, 1 spp, a new seed each call) and forward+backward
+    (`direct_projective`, gradient of the image mean to the vertex positions), as callables."""
     fwd_scene = mitsuba_scene(mi, ply, side, "direct")
     state = {"seed": 0}
 
@@ -73,7 +76,6 @@ def _mitsuba_times(mi, dr, ply, side, repeats):
         img = mi.render(fwd_scene, spp=1, seed=state["seed"])
         return np.array(img)
 
-    fwd = time_call(forward, repeats, warmup=2)["median"]
     bwd_scene = mitsuba_scene(mi, ply, side, "direct_projective")
     params = mi.traverse(bwd_scene)
     key = "mesh.vertex_positions"
@@ -89,8 +91,7 @@ def _mitsuba_times(mi, dr, ply, side, repeats):
         dr.disable_grad(params[key])
         return out
 
-    bwd = time_call(forward_backward, repeats, warmup=2)["median"]
-    return fwd, bwd
+    return forward, forward_backward
 
 
 def run(quick: bool) -> list[Table]:
@@ -100,8 +101,9 @@ def run(quick: bool) -> list[Table]:
 
     table = Table("mitsuba", "Side by side with Mitsuba 3 (llvm_ad_rgb), same mesh and camera",
                   ["faces", "pixels", "ours hard forward ms", "Mitsuba direct 1spp ms",
-                   "ratio hard / direct", "ours soft K=8 fwd+bwd ms",
-                   "Mitsuba direct_projective fwd+bwd ms", "ratio soft / projective"])
+                   "ratio hard / direct", "hard / direct, rounds 25-75%",
+                   "ours soft K=8 fwd+bwd ms", "Mitsuba direct_projective fwd+bwd ms",
+                   "ratio soft / projective", "soft / projective, rounds 25-75%"])
     try:
         mi, dr = import_mitsuba()
     except RuntimeError as exc:
@@ -110,26 +112,34 @@ def run(quick: bool) -> list[Table]:
     import trimesh
 
     cases = [(3, 64)] if quick else [(3, 256), (4, 256), (5, 256)]
-    repeats = 3 if quick else 7
+    repeats = 3 if quick else 15
+    spread = lambda q: f"{q[0]:.3g}-{q[2]:.3g}"
     with tempfile.TemporaryDirectory() as folder:
         for sub, side in cases:
             v, f = sphere_mesh(sub)
             ply = os.path.join(folder, f"sphere{sub}.ply")
             trimesh.Trimesh(v, f, process=False).export(ply)
             try:
-                m_fwd, m_bwd = _mitsuba_times(mi, dr, ply, side, repeats)
+                m_fwd, m_bwd = _mitsuba_calls(mi, dr, ply, side)
+                m_fwd(), m_bwd()  # Mitsuba's kernels compile on the first call
             except Exception as exc:  # noqa: BLE001
                 table.notes.append(f"Mitsuba failed on {len(f)} faces: {type(exc).__name__}: {exc}")
                 continue
             hard = sphere_scene(sub, side, side)
-            o_fwd = time_call(lambda: render(hard), repeats)["median"]
             soft = sphere_scene(sub, side, side, mode="soft", k=8)
             g = loss_grad(soft)
-            o_bwd = time_call(lambda: jax.tree_util.tree_leaves(g(soft)), repeats)["median"]
-            table.add(len(f), f"{side}x{side}", 1e3 * o_fwd, 1e3 * m_fwd, o_fwd / m_fwd,
-                      1e3 * o_bwd, 1e3 * m_bwd, o_bwd / m_bwd)
+            t = time_interleaved({"hard": lambda hard=hard: render(hard), "direct": m_fwd,
+                                  "soft": lambda g=g, soft=soft: jax.tree_util.tree_leaves(g(soft)),
+                                  "projective": m_bwd}, repeats, warmup=2)
+            o_fwd, m_f, o_bwd, m_b = (t[n]["median"] for n in ("hard", "direct", "soft", "projective"))
+            table.add(len(f), f"{side}x{side}", 1e3 * o_fwd, 1e3 * m_f, o_fwd / m_f,
+                      spread(round_ratios(t["hard"], t["direct"])), 1e3 * o_bwd, 1e3 * m_b, o_bwd / m_b,
+                      spread(round_ratios(t["soft"], t["projective"])))
     table.notes.append("targets: hard / direct <= 1.0 and soft / projective <= 2.0 at 256x256, "
-                       "~20k faces; medians after warm-up, both measured in this process (Mitsuba first)")
+                       f"~20k faces; medians of {repeats} rounds after warm-up, the four calls "
+                       "interleaved in one process (each round times each once, the order "
+                       "rotating), so that a slow spell of the machine falls on both renderers; "
+                       "'rounds 25-75%': quartiles of the per-round ratios")
     table.notes.append("Mitsuba's gradient is to the vertex positions only; ours is to every "
                        "leaf (vertices, normals none, material, light, camera)")
     return [table]
