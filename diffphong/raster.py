@@ -2,8 +2,8 @@
 
 Two passes, as in DESIGN.md:
 
-1. *Selection* (integer work, no gradient): every drawable piece goes into the tiles (TILE x
-   TILE pixels) that its screen box (widened by the soft margin) touches, as (tile, piece)
+1. *Selection* (integer work, no gradient): every drawable piece goes into the tiles (8 x 8
+   pixels in hard mode, 4 x 4 in soft mode: `tile_for`) that its screen box (widened by the soft margin) touches, as (tile, piece)
    pairs packed into one int32 key; one sort gives each tile its candidate list; chunks of
    tiles, busiest first, test their candidates pixel by pixel and keep the nearest one (hard)
    or the `K` nearest whose coverage exceeds 1e-4 (soft), by integer min/max on keys that pack
@@ -28,8 +28,19 @@ from jaxtyping import Array, Bool, Float, Int
 from .camera import pixel_centres_screen, screen_to_pixel
 from .numerics import safe_divide
 
-#: default tile side (pixels) of the binning stage
+#: tile side (pixels) of the binning stage in soft mode, and the default of `Capacities`
 TILE = 4
+#: tile side in hard mode: a quarter as many tiles, so a third fewer (tile, piece) pairs to
+#: form and sort (18,836 -> 11,868 for 20,480 faces at 256x256), for twice the candidates
+#: per tile (26 -> 54); the 256x256 hard frame 11-13% faster side by side than with 4 (16:
+#: no faster than 4). Soft mode stays at 4: there every candidate is kept in a sorted list of
+#: K, and 8 made its forward 10% slower.
+HARD_TILE = 8
+
+
+def tile_for(soft: bool) -> int:
+    """The binning tile side of a render mode."""
+    return TILE if soft else HARD_TILE
 #: pixels whose candidate tests run together in one step of the selection loop (16384: the
 #: 256x256 selection pass 5-12% faster than 4096 or 32768, hard and soft, measured side by side)
 CHUNK_PIXELS = 16384
@@ -360,9 +371,10 @@ def rasterize_pieces(screen: Float[Array, "P 3 2"], depth: Float[Array, "P 3"],
     return frags, stats
 
 
-def default_capacities(num_pieces: int, k: int, clip: bool = True) -> Capacities:
+def default_capacities(num_pieces: int, k: int, clip: bool = True, tile: int = TILE) -> Capacities:
     """A first guess; the renderer retries with what the selection pass reports it needed."""
-    return Capacities(pairs=_pow2(max(4096, num_pieces)), per_tile=_pow2(max(32, k)), clip=clip)
+    return Capacities(pairs=_pow2(max(4096, num_pieces)), per_tile=_pow2(max(32, k)), tile=tile,
+                      clip=clip)
 
 
 def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:

@@ -20,8 +20,8 @@ from jaxtyping import Array, Float
 from .blend import blend_hard, blend_soft
 from .camera import view_to_screen, world_to_view
 from .clip import clip_faces, unclipped_faces
-from .raster import (COVERAGE_LOGIT, MIN_AREA, TILE, Capacities, Fragments, RasterStats,
-                     capacities_for, default_capacities, rasterize_pieces, triangle_area2)
+from .raster import (COVERAGE_LOGIT, MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
+                     default_capacities, rasterize_pieces, tile_for, triangle_area2)
 from .scene import Scene
 from .shading import Geometry, scene_geometry, shade
 
@@ -113,7 +113,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     caps = capacities or _CAPACITY_CACHE.get(key)
     if caps is None:
         clip = _is_traced(scene) or _crosses_near_or_far(scene)
-        caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip)
+        caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip,
+                                  tile_for(scene.raster.mode == "soft"))
         if not clip:  # size the binning from the concrete scene: one compilation, not two
             caps = capacities_for(_binning_needs(scene), caps, k)
     if _is_traced(scene):
@@ -171,9 +172,9 @@ def _binning_needs(scene: Scene) -> RasterStats:
     structure compiles once; rounding differences from the traced float32 values are
     covered by the headroom of `capacities_for` and, failing that, by the retry."""
     cam = scene.camera
-    width, height, tile = scene.width, scene.height, TILE
-    ntx, nty = -(-width // tile), -(-height // tile)
     soft = scene.raster.mode == "soft"
+    width, height, tile = scene.width, scene.height, tile_for(soft)
+    ntx, nty = -(-width // tile), -(-height // tile)
     margin_px = (np.sqrt(float(scene.raster.sigma) * COVERAGE_LOGIT) if soft else 0.0) * height / 2
     aspect = width / height
     near, far = float(cam.near), float(cam.far)

@@ -51,6 +51,7 @@ from diffphong.raster import (
     Fragments,
     RasterStats,
     capacities_for,
+    tile_for,
 )
 from diffphong.render import (
     _capacity_key,
@@ -281,7 +282,9 @@ def _rasterize_group(scenes: Sequence[Scene]):
         if _RENDER._crosses_near_or_far(first):  # clipped pieces: what a render of it settles on
             caps = _RENDER._run_binned(_RENDER._rasterize_jit, first, None)[1]
         else:  # its exact needs, counted on the host (no rasterization)
-            caps = capacities_for(_RENDER._binning_needs(first), Capacities(1, 1, clip=False), 1)
+            tile = tile_for(first.raster.mode == "soft")  # the tile _binning_needs counts with
+            caps = capacities_for(_RENDER._binning_needs(first),
+                                  Capacities(1, 1, tile=tile, clip=False), 1)
     stacked = _stack_scenes(scenes)
     while True:
         out = jax.device_get(_raster_pixels(stacked, caps))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import diffphong
-from diffphong.raster import Capacities
+from diffphong.raster import Capacities, tile_for
 
 from scenes import (grid_plane, icosphere, material, orthographic_camera, perspective_camera,
                     scene_dict, transformed, with_changes, write_scene)
@@ -40,27 +40,36 @@ def test_host_estimate_equals_what_the_selection_pass_needs(tmp_path, case):
     assert not render_module._crosses_near_or_far(scene)
     host = render_module._binning_needs(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
-    roomy = Capacities(pairs=1 << 18, per_tile=1024, clip=False)
+    roomy = Capacities(pairs=1 << 18, per_tile=1024, tile=tile_for(scene.raster.mode == "soft"),
+                       clip=False)
     _, stats = render_module._render_jit(scene, roomy)
     assert int(stats.pairs_needed) == host.pairs_needed
     assert int(stats.per_tile_needed) == host.per_tile_needed
     assert host.pairs_needed > 0 and host.per_tile_needed >= k // 2
 
 
-def test_one_triangle_by_hand(tmp_path):
+@pytest.mark.parametrize("mode, tile, pairs", [("hard", 8, 2 * 1), ("soft", 4, 4 * 2)])
+def test_one_triangle_by_hand(tmp_path, mode, tile, pairs):
     """A triangle whose pixel box spans columns 8..23 and rows 8..15 of a 32x32 image covers
-    4 x 2 tiles of 4x4 pixels, one pair each; the busiest tile holds it once."""
+    2 x 1 tiles of 8x8 pixels (hard mode) or 4 x 2 tiles of 4x4 pixels (soft mode, whose
+    margin of sqrt(1e-9 * 9.21) * 16 = 0.0015 px widens the box past no pixel centre), one
+    pair each; the busiest tile holds it once."""
     # Orthographic, ortho height 2: screen x = view x, and column = (x + 1) * 16 - 0.5.
     vertices = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.0, 0.0]])
     # corners at columns 7.5, 23.5 and rows 7.5, 15.5: pixel centres 8..23, 8..15
     faces = np.array([[0, 2, 1]])
+    raster = {"raster": {"mode": "soft", "sigma": 1e-9, "faces_per_pixel": 1}} if mode == "soft" else {}
     path = write_scene(tmp_path, scene_dict(
-        [("tri.obj", material())], width=32, height=32,
+        [("tri.obj", material())], width=32, height=32, **raster,
         camera=orthographic_camera(eye=(0.0, 0.0, 3.0), ortho_height=2.0)),
         {"tri.obj": (vertices, faces)})
     scene = render_module.canonicalize(diffphong.load_scene(path))
+    assert tile_for(mode == "soft") == tile
     host = render_module._binning_needs(scene)
-    assert (host.pairs_needed, host.per_tile_needed) == (4 * 2, 1)
+    assert (host.pairs_needed, host.per_tile_needed) == (pairs, 1)
+    _, stats = render_module._render_jit(scene, Capacities(pairs=64, per_tile=8, tile=tile,
+                                                           clip=False))
+    assert (int(stats.pairs_needed), int(stats.per_tile_needed)) == (pairs, 1)
 
 
 def test_first_render_of_a_soft_structure_compiles_once(tmp_path):
