@@ -228,7 +228,8 @@ def test_cli_fits_a_synth_dataset(tmp_path, capsys):
 def _mixed_problems(folder, noise=0.0):
     """Four problems of two meshes and two image sizes (two groups for the batched
     preparation); in the dense group, problem 3's sphere is farther away, with more faces per
-    screen tile, so that it needs larger binning capacities than problem 2."""
+    screen tile, so that it needs larger binning capacities than problem 2 (busiest 8x8 tile:
+    40 candidates, capacity 64, against 96, capacity 128)."""
     from diffphong.render import render
     from diffphong.scene import load_scene
 
@@ -236,7 +237,7 @@ def _mixed_problems(folder, noise=0.0):
     rng = np.random.default_rng(5)
     starts, targets, masks = [], [], []
     cases = [("ico.obj", 24, 20, (0.0, 0.3, 3.5)), ("ico.obj", 24, 20, (0.4, 0.2, 3.2)),
-             ("dense.obj", 20, 16, (0.0, 0.3, 2.4)), ("dense.obj", 20, 16, (0.0, 0.3, 3.0))]
+             ("dense.obj", 20, 16, (0.0, 0.3, 2.0)), ("dense.obj", 20, 16, (0.0, 0.3, 3.0))]
     for i, (mesh, w, h, eye) in enumerate(cases):
         camera = ts.perspective_camera(eye=eye, far=20.0)
         truth = ts.scene_dict([(mesh, ts.material(diffuse=(0.6, 0.4, 0.3), specular=0.3,
