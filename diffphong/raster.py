@@ -3,13 +3,13 @@
 Two passes, as in DESIGN.md:
 
 1. *Selection* (integer work, no gradient): every drawable piece goes into the tiles (8 x 8
-   pixels in hard mode, 4 x 4 in soft mode: `tile_for`) that its screen box (widened by the soft margin) touches, as (tile, piece)
-   pairs packed into one int32 key; one sort gives each tile its candidate list; chunks of
-   tiles, busiest first, test their candidates pixel by pixel and keep the nearest one (hard)
-   or the `K` nearest whose coverage exceeds 1e-4 (soft), by integer min/max on keys that pack
-   depth and candidate slot. Capacities (pairs, candidates per tile) are static; the counts that
-   would be needed are returned so that the caller can detect an overflow and retry, never
-   dropping a face silently.
+   pixels in hard mode, 4 x 4 in soft mode: `tile_for`) that its screen box (widened by the
+   soft margin) touches, as (tile, piece) pairs packed into one int32 key; one sort gives each
+   tile its candidate list; chunks of tiles, busiest first, test their candidates pixel by
+   pixel and keep the nearest one (hard) or the `K` nearest whose coverage exceeds 1e-4
+   (soft), by integer min/max on keys that pack depth and candidate slot. Capacities (pairs,
+   candidates per tile) are static; the counts that would be needed are returned so that the
+   caller can detect an overflow and retry, never dropping a face silently.
 2. *Fragments* (differentiable): for the selected pieces only, barycentrics, depth and the
    signed distance to the boundary are recomputed from the geometry, so gradients reach the
    vertices and the camera while the memory of the backward pass is O(H W K).
@@ -34,13 +34,8 @@ TILE = 4
 #: form and sort (18,836 -> 11,868 for 20,480 faces at 256x256), for twice the candidates
 #: per tile (26 -> 54); the 256x256 hard frame 11-13% faster side by side than with 4 (16:
 #: no faster than 4). Soft mode stays at 4: there every candidate is kept in a sorted list of
-#: K, and 8 made its forward 10% slower.
+#: K, and 8 made its forward 10% slower (ad-hoc A/B scripts, BENCHMARKS.md 2026-12-16).
 HARD_TILE = 8
-
-
-def tile_for(soft: bool) -> int:
-    """The binning tile side of a render mode."""
-    return TILE if soft else HARD_TILE
 #: pixels whose candidate tests run together in one step of the selection loop (16384: the
 #: 256x256 selection pass 5-12% faster than 4096 or 32768, hard and soft, measured side by side)
 CHUNK_PIXELS = 16384
@@ -49,6 +44,11 @@ COVERAGE_MIN = 1e-4
 COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
 #: pieces with a smaller screen-space area (in screen units squared) are degenerate: not drawn
 MIN_AREA = 1e-14
+
+
+def tile_for(soft: bool) -> int:
+    """The binning tile side of a render mode."""
+    return TILE if soft else HARD_TILE
 
 
 class Capacities(NamedTuple):
