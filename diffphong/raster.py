@@ -238,8 +238,9 @@ def _select(screen, depth, ok, width, height, margin, thr2, k, soft, perspective
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
     needed = needed.at[num_tiles].set(0)  # the padding tile
     count = jnp.minimum(needed, caps.per_tile)
-    slot = jnp.arange(caps.per_tile, dtype=jnp.int32)
-    cand = p[jnp.minimum(start[:, None] + slot[None, :], caps.pairs - 1)]  # (T + 1, C)
+    # a tile's candidate j is p[start + j]: gathered where it is used (chunk by chunk in the
+    # loop, and once per pixel at the end), not as a (tiles, per_tile) table (2-5% of the
+    # 256x256 frame, hard and soft, side by side)
     rows = _piece_rows(screen, depth, soft, perspective)
 
     tt = tile * tile
@@ -262,19 +263,21 @@ def _select(screen, depth, ok, width, height, margin, thr2, k, soft, perspective
     # their precision follows the tile's depth range, not the distance to the camera.
     corner_keys = -rows[:, 9:12] if perspective else rows[:, 9:12]
     piece_min = jnp.min(corner_keys, axis=1)
-    tile_base = jnp.min(jnp.where(slot[None, :] < count[:, None], piece_min[cand], jnp.inf), 1)
+    tile_base = jnp.full(num_tiles + 1, jnp.inf, dtype).at[tile_id].min(
+        piece_min[p], indices_are_sorted=True)
     tile_base = jnp.where(tile_base < jnp.inf, tile_base, 0.0)
 
     def one_chunk(c, out):
         ids = jax.lax.dynamic_slice(order, (c * chunk,), (chunk,))
-        cnt, cands, base = count[ids], cand[ids], tile_base[ids][:, None]
+        cnt, first, base = count[ids], start[ids], tile_base[ids][:, None]
         column = (ids % ntx)[:, None] * tile + lx
         row = (ids // ntx)[:, None] * tile + ly
         px = (2.0 * (column.astype(dtype) + 0.5) / width - 1.0) * aspect
         py = 1.0 - 2.0 * (row.astype(dtype) + 0.5) / height
 
         def one_candidate(j, buf):
-            z = _pixel_keys(rows[cands[:, j]], px, py, j < cnt, soft, perspective, thr2)
+            piece = p[jnp.minimum(first + j, caps.pairs - 1)]
+            z = _pixel_keys(rows[piece], px, py, j < cnt, soft, perspective, thr2)
             return _insert(buf, _packed_keys(jnp.maximum(z - base, 0.0), j, slot_bits))
 
         init = (jnp.full((chunk, tt), none, key_dtype),) * k
@@ -289,7 +292,7 @@ def _select(screen, depth, ok, width, height, margin, thr2, k, soft, perspective
         out.reshape(-1, tt, k))[:num_tiles]
     found = keys != none
     slots = (keys & ((1 << slot_bits) - 1)).astype(jnp.int32)
-    ids = cand[jnp.arange(num_tiles)[:, None, None], jnp.where(found, slots, 0)]
+    ids = p[jnp.minimum(start[:num_tiles, None, None] + jnp.where(found, slots, 0), caps.pairs - 1)]
     ids = _untile(ids, nty, ntx, tile, k)[:height, :width]
     found = _untile(found, nty, ntx, tile, k)[:height, :width]
     return ids, found, RasterStats(total, jnp.max(needed))

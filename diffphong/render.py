@@ -28,6 +28,7 @@ from .shading import Geometry, scene_geometry, shade
 #: how many times each jitted entry point was traced (a trace is a compilation); for tests
 TRACE_COUNTS: Counter = Counter()
 _CAPACITY_CACHE: dict = {}
+_RESERVED: dict = {}  # capacities that reserve_capacities set, per structure
 
 
 def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
@@ -113,10 +114,13 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     caps = capacities or _CAPACITY_CACHE.get(key)
     if caps is None:
         clip = _is_traced(scene) or _crosses_near_or_far(scene)
-        caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip,
-                                  tile_for(scene.raster.mode == "soft"))
+        tile = tile_for(scene.raster.mode == "soft")
+        caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip, tile)
         if not clip:  # size the binning from the concrete scene: one compilation, not two
-            caps = capacities_for(_binning_needs(scene), caps, k)
+            # from the count alone (with capacities_for's headroom), not floored by the
+            # guess: the sort and the prefix sums cost what the capacity is (the 256x256
+            # hard frame, 20,480 faces: 16,384 pairs instead of 32,768, 4-7% faster)
+            caps = capacities_for(_binning_needs(scene), Capacities(1, 1, tile, clip=False), k)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -205,6 +209,22 @@ def _binning_needs(scene: Scene) -> RasterStats:
             np.add.at(hist, (ty, tx), sign)
     per_tile = int(np.cumsum(np.cumsum(hist, 0), 1)[:nty, :ntx].max(initial=0))
     return RasterStats(pairs_needed=pairs, per_tile_needed=per_tile)
+
+
+def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
+    """Sizes the binning capacities of `scene`'s structure (a concrete rasterization) and
+    multiplies them by `factor`, for traced renders whose geometry moves (a camera or vertex
+    fit): under a transformation they cannot grow, and an overflow stops with an error.
+    Returns the capacities now cached for the structure."""
+    caps = _run_binned(_rasterize_jit, scene, None)[1]
+    key = _capacity_key(canonicalize(scene))
+    if _RESERVED.get(key) == caps:  # grown before, and this scene fits: not grown again
+        return caps
+    grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
+    caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
+                         per_tile=max(caps.per_tile, grown(caps.per_tile)))
+    _CAPACITY_CACHE[key] = _RESERVED[key] = caps
+    return caps
 
 
 def render(scene: Scene, capacities: Capacities | None = None) -> Float[Array, "H W 3"]:

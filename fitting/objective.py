@@ -25,7 +25,7 @@ from jaxtyping import Array, Float
 from diffphong.camera import view_direction
 from diffphong.errors import DiffphongError
 from diffphong.raster import Fragments
-from diffphong.render import _shade_impl, rasterize
+from diffphong.render import _shade_impl, rasterize, reserve_capacities
 from diffphong.scene import Scene
 from diffphong.numerics import safe_normalize
 from diffphong.shading import Geometry, phong, scene_geometry
@@ -211,7 +211,9 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
         target = np.asarray(target, np.float64)
         sqrt_w = np.asarray(sqrt_w, np.float64)
         if _needs_raster(layout):
-            rasterize(scene)  # sizes the binning capacities before the solver traces it
+            # sizes the binning capacities before the solver traces it, with room for the
+            # geometry to move on screen as the camera or the vertices change
+            reserve_capacities(scene)
             views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),
                               jnp.zeros((), dtype), kind="raster"))
             continue

@@ -79,3 +79,48 @@ def test_first_render_of_a_soft_structure_compiles_once(tmp_path):
     before = render_module.TRACE_COUNTS["render"]
     diffphong.render(scene)
     assert render_module.TRACE_COUNTS["render"] == before + 1
+
+
+def _pow2(n):
+    return 1 << (int(n) - 1).bit_length()
+
+
+def test_first_capacities_follow_the_count_not_the_face_count(tmp_path):
+    """The pair capacity of an unclipped scene is the host count with 25% headroom, rounded
+    up to a power of two: not floored by the face count (the sort and the prefix sums cost
+    what the capacity is). Here 1,400 faces, most of them off screen or culled, need far
+    fewer pairs than the 4,096 the face-count guess would give."""
+    scene = render_module.canonicalize(_scene(tmp_path, **CASES["close"]))
+    render_module._CAPACITY_CACHE.clear()
+    needs = render_module._binning_needs(scene)
+    diffphong.render(scene)
+    caps = render_module._CAPACITY_CACHE[render_module._capacity_key(scene)]
+    assert caps.pairs == _pow2(int(needs.pairs_needed * 1.25) + 1)
+    assert caps.per_tile == _pow2(int(needs.per_tile_needed * 1.25) + 1)
+    assert caps.pairs < _pow2(max(4096, scene.num_faces))
+
+
+def test_reserved_capacities_double_once_and_grow_with_a_larger_scene(tmp_path):
+    """`reserve_capacities` (for fits that move the geometry under a trace) doubles what a
+    scene needs, once; a scene of the same structure that fits keeps them; one that needs
+    more per tile grows them to fit it (with capacities_for's headroom), then doubles."""
+    load = lambda name, eye, fov: render_module.canonicalize(_scene(
+        tmp_path / name, camera=perspective_camera(eye=eye, fov_y_deg=fov)))
+    small = load("small", (0.0, 0.0, 1.8), 40.0)
+    middle = load("middle", (0.0, 0.3, 3.5), 40.0)
+    top = load("top", (0.0, 3.0, 1.5), 70.0)
+    needs = [render_module._binning_needs(s) for s in (small, middle, top)]
+    # (pairs, per tile): (408, 14), (782, 43), (576, 88) when this test was written
+    assert needs[0].pairs_needed < needs[1].pairs_needed <= 2 * _pow2(needs[0].pairs_needed * 1.25 + 1)
+    render_module._CAPACITY_CACHE.clear()
+    render_module._RESERVED.clear()
+    reserved = render_module.reserve_capacities(small)
+    fitted = (_pow2(int(needs[0].pairs_needed * 1.25) + 1), _pow2(int(needs[0].per_tile_needed * 1.25) + 1))
+    assert (reserved.pairs, reserved.per_tile) == (2 * fitted[0], 2 * fitted[1])
+    assert render_module.reserve_capacities(small) == reserved  # not grown again
+    assert needs[1].per_tile_needed <= reserved.per_tile
+    assert render_module.reserve_capacities(middle) == reserved  # it fits: kept
+    assert needs[2].per_tile_needed > reserved.per_tile
+    grown = render_module.reserve_capacities(top)
+    assert grown.per_tile == 2 * _pow2(int(needs[2].per_tile_needed * 1.25) + 1)
+    assert grown.pairs == 2 * reserved.pairs
