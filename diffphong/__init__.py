@@ -1,18 +1,25 @@
 """diffphong: a differentiable renderer for the Phong illumination model, in JAX.
 
-The public API is what this module exports.
+The public API is what this module exports. Importing it makes glibc keep freed memory for
+reuse (`diffphong.memory`; DIFFPHONG_KEEP_MEMORY=0 leaves the allocator as it is).
 """
+
+from .memory import _from_environment
+
+_from_environment()  # before JAX allocates: see diffphong.memory
 
 from .errors import DiffphongError
 from .gradcheck import GradcheckReport, gradcheck
 from .images import read_image, write_image
+from .memory import keep_freed_memory
 from .raster import Capacities, Fragments
 from .render import rasterize, render, shade_fragments
 from .scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject, load_scene,
                     save_scene, scene_from_dict, scene_to_dict)
 
 __all__ = [
-    "Camera", "Capacities", "DiffphongError", "Fragments", "GradcheckReport", "gradcheck", "Light", "Material", "Mesh", "Raster",
+    "Camera", "Capacities", "DiffphongError", "Fragments", "GradcheckReport", "gradcheck",
+    "keep_freed_memory", "Light", "Material", "Mesh", "Raster",
     "Scene", "SceneObject", "load_scene", "rasterize", "read_image", "render", "save_scene",
     "scene_from_dict", "scene_to_dict", "shade_fragments", "write_image",
 ]

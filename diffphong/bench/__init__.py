@@ -37,6 +37,9 @@ def machine_markdown(info: dict) -> str:
             "- versions: " + ", ".join(f"{k} {info[k]}" for k in
                                       ("python", "jax", "jaxlib", "numpy", "equinox",
                                        "optimistix", "optax", "mitsuba", "drjit"))]
+    if "freed memory kept (diffphong.memory)" in info:
+        rows.append("- freed memory kept for reuse (diffphong.memory): "
+                    + ("yes" if info["freed memory kept (diffphong.memory)"] else "no"))
     return "\n".join(rows)
 
 

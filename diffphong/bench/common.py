@@ -148,6 +148,12 @@ def _version(module: str) -> str:
         return "not installed"
 
 
+def _memory_kept() -> bool:
+    from .. import memory
+
+    return memory.kept()
+
+
 def machine_info() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
@@ -155,6 +161,7 @@ def machine_info() -> dict:
         "cpu": _cpu_model(), "cores": os.cpu_count(), "ram_gib": _ram_gib(),
         "load_average_at_start": None if load is None else [round(x, 2) for x in load],
         "python": platform.python_version(),
+        "freed memory kept (diffphong.memory)": _memory_kept(),
         **{name: _version(name) for name in
            ("jax", "jaxlib", "numpy", "equinox", "optimistix", "optax", "mitsuba", "drjit")},
         "command": "diffphong bench " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["bench"]

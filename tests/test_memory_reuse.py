@@ -1,0 +1,53 @@
+"""`import diffphong` makes glibc keep freed memory (diffphong.memory): once the heap has
+grown to what a compiled program needs, its next runs reuse the freed buffers instead of
+faulting fresh zeroed pages in. Counted with the kernel's minor page faults per call, in
+fresh processes, against the same program with DIFFPHONG_KEEP_MEMORY=0."""
+
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+PROBE = r"""
+import json, resource
+import diffphong, diffphong.memory
+import jax, jax.numpy as jnp
+# 16 Mi floats: the barrier makes XLA materialize x * 2 + 1, a 64 MiB temporary buffer
+# that every call allocates and frees (the output is one number)
+f = jax.jit(lambda x: jax.lax.optimization_barrier(x * 2.0 + 1.0).sum())
+x = jnp.ones((1 << 24,), jnp.float32)
+faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+calls = []
+for _ in range(20):
+    before = faults()
+    f(x).block_until_ready()
+    calls.append(faults() - before)
+print(json.dumps({"kept": diffphong.memory.kept(), "faults": calls}))
+"""
+
+PAGES = (1 << 26) // 4096  # the 64 MiB buffer in 4 KiB pages
+
+
+def _probe(keep: str) -> dict:
+    env = dict(os.environ, DIFFPHONG_KEEP_MEMORY=keep, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True,
+                         timeout=300, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+                    reason="mallopt is glibc's")
+def test_freed_buffers_are_reused_not_faulted_in_again():
+    kept, default = _probe("1"), _probe("0")
+    assert kept["kept"] and not default["kept"]
+    # glibc's default maps a block this large afresh on every call (its mmap threshold is
+    # at most 32 MiB), so every call faults the whole buffer in
+    assert min(default["faults"][10:]) >= PAGES // 2
+    # kept: after the heap has grown (the first calls may fault while it does), most calls
+    # fault nothing (when this test was written, calls 5-20 faulted 0-1 pages, with at most
+    # two relapses of a whole buffer in the runs looked at)
+    quiet = sum(n < 64 for n in kept["faults"][10:])
+    assert quiet >= 6, kept["faults"]
