@@ -47,6 +47,31 @@ def test_time_interleaved_rotates_the_order_and_times_each_call(monkeypatch):
     assert round_ratios(result["c"], result["b"]) == pytest.approx((4 / 3, 4 / 3, 2.0))
 
 
+def test_time_interleaved_runs_separate_the_first_call_from_the_warm_ones(monkeypatch):
+    """run=3: each round calls each function three times in a row; the first call of a run
+    (a: 5 s, b: 2 s) goes to "times", the median of the other two (a: 1 and 2 s, b: 1 s) to
+    "warm_times"."""
+    now = [0.0]
+    monkeypatch.setattr(common, "clock", lambda: now[0])
+    order = []
+    durations = {"a": [5.0, 1.0, 2.0], "b": [2.0, 1.0, 1.0]}
+
+    def call(name):
+        def fn():
+            order.append(name)
+            n = len([x for x in order if x == name]) - 1  # warm-up was call 0
+            now[0] += durations[name][(n - 1) % 3] if n else 0.0
+        return fn
+
+    result = time_interleaved({"a": call("a"), "b": call("b")}, repeats=2, warmup=1, run=3)
+    assert order == ["a", "b"] + ["a"] * 3 + ["b"] * 3 + ["b"] * 3 + ["a"] * 3
+    assert result["a"]["times"] == [5.0, 5.0] and result["b"]["times"] == [2.0, 2.0]
+    assert result["a"]["warm_times"] == [1.5, 1.5] and result["b"]["warm_times"] == [1.0, 1.0]
+    assert result["a"]["warm_median"] == 1.5
+    assert round_ratios(result["a"], result["b"], "warm_times") == pytest.approx((1.5,) * 3)
+    assert round_ratios(result["a"], result["b"]) == pytest.approx((2.5,) * 3)
+
+
 def _parse_markdown(text):
     rows = [l for l in text.splitlines() if l.startswith("|")]
     cells = [[c.strip() for c in r.strip("|").split("|")] for r in rows]

@@ -40,29 +40,44 @@ def time_call(fn, repeats: int = 5, warmup: int = 1) -> dict:
     return {"median": float(np.median(times)), "min": float(np.min(times)), "times": times}
 
 
-def time_interleaved(fns: dict, repeats: int = 5, warmup: int = 1) -> dict:
+def time_interleaved(fns: dict, repeats: int = 5, warmup: int = 1, run: int = 1) -> dict:
     """Wall times (seconds) of several calls measured side by side: after `warmup` calls of
-    each, every round times each function once, the order rotating from round to round, so
-    that a slow spell of a shared machine falls on all of them alike instead of on whichever
-    was being timed then. Returns, per name, the median, min and all times (round order)."""
+    each, every round calls each function `run` times in a row, the order rotating from
+    round to round, so that a slow spell of a shared machine falls on all of them alike
+    instead of on whichever was being timed then. Returns, per name, the times of each
+    round's first call ("times": right after another function, with caches and memory as it
+    left them; their median and min) and, for run > 1, the median of each round's other
+    calls ("warm_times": as in a loop of one renderer; "warm_median")."""
     names = list(fns)
     for name in names:
         for _ in range(warmup):
             block(fns[name]())
     times = {name: [] for name in names}
+    warm = {name: [] for name in names}
     for r in range(repeats):
         for i in range(len(names)):
             name = names[(r + i) % len(names)]
-            start = clock()
-            block(fns[name]())
-            times[name].append(clock() - start)
-    return {name: {"median": float(np.median(t)), "min": float(np.min(t)), "times": t}
-            for name, t in times.items()}
+            calls = []
+            for _ in range(run):
+                start = clock()
+                block(fns[name]())
+                calls.append(clock() - start)
+            times[name].append(calls[0])
+            if run > 1:
+                warm[name].append(float(np.median(calls[1:])))
+    out = {name: {"median": float(np.median(t)), "min": float(np.min(t)), "times": t}
+           for name, t in times.items()}
+    if run > 1:
+        for name in names:
+            out[name]["warm_times"] = warm[name]
+            out[name]["warm_median"] = float(np.median(warm[name]))
+    return out
 
 
-def round_ratios(a: dict, b: dict) -> tuple[float, float, float]:
-    """Quartiles (25, 50, 75%) of the per-round ratios a / b of two `time_interleaved` entries."""
-    ratios = np.asarray(a["times"]) / np.asarray(b["times"])
+def round_ratios(a: dict, b: dict, key: str = "times") -> tuple[float, float, float]:
+    """Quartiles (25, 50, 75%) of the per-round ratios a / b of two `time_interleaved`
+    entries (of their first calls, or with key="warm_times" of their warm calls)."""
+    ratios = np.asarray(a[key]) / np.asarray(b[key])
     return tuple(float(q) for q in np.percentile(ratios, [25, 50, 75]))
 
 

@@ -15,6 +15,8 @@ import numpy as np
 from .common import (Table, loss_grad, round_ratios, sphere_mesh, sphere_scene,
                      time_interleaved)
 
+#: calls of each renderer in a row per round: the first after the other renderer, then warm
+RUN = 3
 _LLVM_GLOBS = ["/usr/lib/x86_64-linux-gnu/libLLVM-1*.so*", "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
                "/usr/lib/llvm-*/lib/libLLVM*.so*"]
 
@@ -102,8 +104,12 @@ def run(quick: bool) -> list[Table]:
     table = Table("mitsuba", "Side by side with Mitsuba 3 (llvm_ad_rgb), same mesh and camera",
                   ["faces", "pixels", "ours hard forward ms", "Mitsuba direct 1spp ms",
                    "ratio hard / direct", "hard / direct, rounds 25-75%",
+                   "warm: ours hard ms", "warm: Mitsuba direct ms", "warm: ratio hard / direct",
+                   "warm: hard / direct, rounds 25-75%",
                    "ours soft K=8 fwd+bwd ms", "Mitsuba direct_projective fwd+bwd ms",
-                   "ratio soft / projective", "soft / projective, rounds 25-75%"])
+                   "ratio soft / projective", "soft / projective, rounds 25-75%",
+                   "warm: ours soft ms", "warm: Mitsuba projective ms",
+                   "warm: ratio soft / projective", "warm: soft / projective, rounds 25-75%"])
     try:
         mi, dr = import_mitsuba()
     except RuntimeError as exc:
@@ -130,15 +136,20 @@ def run(quick: bool) -> list[Table]:
             g = loss_grad(soft)
             t = time_interleaved({"hard": lambda hard=hard: render(hard), "direct": m_fwd,
                                   "soft": lambda g=g, soft=soft: jax.tree_util.tree_leaves(g(soft)),
-                                  "projective": m_bwd}, repeats, warmup=2)
-            o_fwd, m_f, o_bwd, m_b = (t[n]["median"] for n in ("hard", "direct", "soft", "projective"))
-            table.add(len(f), f"{side}x{side}", 1e3 * o_fwd, 1e3 * m_f, o_fwd / m_f,
-                      spread(round_ratios(t["hard"], t["direct"])), 1e3 * o_bwd, 1e3 * m_b, o_bwd / m_b,
-                      spread(round_ratios(t["soft"], t["projective"])))
+                                  "projective": m_bwd}, repeats, warmup=2, run=RUN)
+            cells = []
+            for ours, theirs in (("hard", "direct"), ("soft", "projective")):
+                for key, median in (("times", "median"), ("warm_times", "warm_median")):
+                    a, b = t[ours][median], t[theirs][median]
+                    cells += [1e3 * a, 1e3 * b, a / b, spread(round_ratios(t[ours], t[theirs], key))]
+            table.add(len(f), f"{side}x{side}", *cells)
     table.notes.append("targets: hard / direct <= 1.0 and soft / projective <= 2.0 at 256x256, "
                        f"~20k faces; medians of {repeats} rounds after warm-up, the four calls "
-                       "interleaved in one process (each round times each once, the order "
-                       "rotating), so that a slow spell of the machine falls on both renderers; "
+                       f"interleaved in one process (each round calls each {RUN} times in a "
+                       "row, the order rotating), so that a slow spell of the machine falls "
+                       "on both renderers; the plain columns time each run's first call (right "
+                       "after the other renderer, with the caches it left), the 'warm' ones "
+                       f"the median of the other {RUN - 1} (as in a loop of one renderer); "
                        "'rounds 25-75%': quartiles of the per-round ratios")
     table.notes.append("Mitsuba's gradient is to the vertex positions only; ours is to every "
                        "leaf (vertices, normals none, material, light, camera)")
