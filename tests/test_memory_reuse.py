@@ -31,15 +31,18 @@ print(json.dumps({"kept": diffphong.memory.kept(), "faults": calls}))
 PAGES = (1 << 26) // 4096  # the 64 MiB buffer in 4 KiB pages
 
 
-def _probe(keep: str) -> dict:
-    env = dict(os.environ, DIFFPHONG_KEEP_MEMORY=keep, JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True,
+def _probe(keep: str, probe: str = PROBE, **env) -> dict:
+    env = dict(os.environ, DIFFPHONG_KEEP_MEMORY=keep, JAX_PLATFORMS="cpu", **env)
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
                          timeout=300, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
-                    reason="mallopt is glibc's")
+glibc = pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+                           reason="mallopt is glibc's")
+
+
+@glibc
 def test_freed_buffers_are_reused_not_faulted_in_again():
     kept, default = _probe("1"), _probe("0")
     assert kept["kept"] and not default["kept"]
@@ -51,3 +54,28 @@ def test_freed_buffers_are_reused_not_faulted_in_again():
     # two relapses of a whole buffer in the runs looked at)
     quiet = sum(n < 64 for n in kept["faults"][10:])
     assert quiet >= 6, kept["faults"]
+
+
+CAP_PROBE = r"""
+import ctypes, json, time
+import diffphong, diffphong.memory as memory
+import jax, jax.numpy as jnp
+f = jax.jit(lambda x: jax.lax.optimization_barrier(x * 2.0 + 1.0).sum())
+x = jnp.ones((1 << 24,), jnp.float32)
+for _ in range(3):
+    f(x).block_until_ready()
+del x
+time.sleep(4 * memory.WATCH_INTERVAL)  # the watcher looks at the heap in the meantime
+print(json.dumps({"cap": memory.cap_bytes(), "resident": memory.resident_anonymous()}))
+"""
+
+
+@glibc
+def test_kept_memory_is_capped():
+    """Above the cap, the watcher hands the free heap back to the kernel (malloc_trim): with
+    a cap of 16 MiB the freed 64 MiB buffers (and the deleted input) are not kept resident;
+    with 1 GiB they are."""
+    small = _probe("1", CAP_PROBE, DIFFPHONG_KEEP_MEMORY_MAX="16")
+    large = _probe("1", CAP_PROBE, DIFFPHONG_KEEP_MEMORY_MAX="1024")
+    assert small["cap"] == 16 * 2**20 and large["cap"] == 2**30
+    assert large["resident"] - small["resident"] >= 64 * 2**20
