@@ -1,7 +1,7 @@
 """diffphong: a differentiable renderer for the Phong illumination model, in JAX.
 
-The public API is what this module exports. Importing it makes glibc keep freed memory for
-reuse (`diffphong.memory`; DIFFPHONG_KEEP_MEMORY=0 leaves the allocator as it is).
+The public API is what this module exports. With DIFFPHONG_KEEP_MEMORY=1, importing it makes
+glibc keep freed memory for reuse (`diffphong.memory`, `keep_freed_memory`).
 """
 
 from .memory import _from_environment

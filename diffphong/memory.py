@@ -21,8 +21,13 @@ half second and, when more than the cap of freed memory is resident (anonymous r
 memory minus what malloc has handed out, `mallinfo2`; the cap is DIFFPHONG_KEEP_MEMORY_MAX
 in MiB, by default 1 GiB: `cap_bytes`), hands the free pages back (`malloc_trim`), as a
 caching allocator with a limit does. With a cap of 2.9 GiB the 1024x1024 soft case of 20,480
-faces peaked at 8.2 GiB, against 5.5 GiB with the allocator's defaults. `import diffphong` calls it
-unless DIFFPHONG_KEEP_MEMORY=0; elsewhere than glibc it does nothing.
+faces peaked at 8.2 GiB, against 5.5 GiB with the allocator's defaults.
+
+It is opt-in: `diffphong.keep_freed_memory()` before the work, or DIFFPHONG_KEEP_MEMORY=1
+before `import diffphong`. `diffphong bench` turns it on (its tables record it) unless
+DIFFPHONG_KEEP_MEMORY=0. Not the default, because one arena for every thread may slow XLA's
+multi-threaded compilation, which was not measured apart from the machine's load yet.
+Elsewhere than glibc it does nothing.
 """
 
 from __future__ import annotations
@@ -125,6 +130,5 @@ def kept() -> bool:
 
 
 def _from_environment() -> None:
-    value = os.environ.get(ENV, "1").strip().lower()
-    if value not in ("0", "false", "no", "off"):
+    if os.environ.get(ENV, "").strip().lower() in ("1", "true", "yes", "on"):
         keep_freed_memory()
