@@ -25,8 +25,9 @@ faces peaked at 8.2 GiB, against 5.5 GiB with the allocator's defaults.
 
 It is opt-in: `diffphong.keep_freed_memory()` before the work, or DIFFPHONG_KEEP_MEMORY=1
 before `import diffphong`. `diffphong bench` turns it on (its tables record it) unless
-DIFFPHONG_KEEP_MEMORY=0. Not the default, because one arena for every thread may slow XLA's
-multi-threaded compilation, which was not measured apart from the machine's load yet.
+DIFFPHONG_KEEP_MEMORY=0. Not the default: the test suite, one long process that compiles
+hundreds of programs, used 24 min of CPU with it against 9 min without (BENCHMARKS.md), for a
+cause not yet found (a single compile does not use more CPU with it).
 Elsewhere than glibc it does nothing.
 """
 
