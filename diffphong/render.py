@@ -216,9 +216,17 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     multiplies them by `factor`, for traced renders whose geometry moves (a camera or vertex
     fit): under a transformation they cannot grow, and an overflow stops with an error.
     Returns the capacities now cached for the structure."""
-    caps = _run_binned(_rasterize_jit, scene, None)[1]
     key = _capacity_key(canonicalize(scene))
-    if _RESERVED.get(key) == caps:  # grown before, and this scene fits: not grown again
+    reserved = _RESERVED.get(key)
+    if reserved is not None and _CAPACITY_CACHE.get(key) == reserved \
+            and not _crosses_near_or_far(scene) \
+            and not bool(_binning_needs(scene).overflow(reserved)):
+        # grown before, and this scene fits (counted on the host): nothing to rasterize, so
+        # nothing to compile (a concrete rasterization with the grown capacities would be a
+        # new program; a coarse-to-fine fit calls this once per stage)
+        return reserved
+    caps = _run_binned(_rasterize_jit, scene, None)[1]
+    if reserved == caps:  # grown before, and this scene fits: not grown again
         return caps
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
     caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
