@@ -6,8 +6,8 @@ MiB) and the per-thread arenas' heaps come from `mmap` and go back with `munmap`
 call faults its buffers in again, one zeroed 4 KiB page at a time. On the 2-core VM of
 BENCHMARKS.md the soft 256x256 forward+backward (20,480 faces, K=8) faulted in 77,116 pages
 (about 300 MiB) per call, and a quarter of its CPU samples were in the kernel's page-fault
-path (`perf record`). Keeping freed memory, as Dr.Jit's and PyTorch's caching allocators
-do, took that call from 706 to 482-494 ms and its faults to none (ad-hoc script, 2026-12-16),
+path (`perf record`). Keeping freed memory, as Dr.Jit's allocator and PyTorch's CUDA
+caching allocator do, took that call from 706 to 482-494 ms and its faults to none (ad-hoc script, 2026-12-16),
 and the hard frame timed right after it was no longer slowed.
 
 `keep_freed_memory` sets three glibc `mallopt` parameters: one arena for every thread (so

@@ -21,13 +21,12 @@ def run(args) -> int:
     import os
 
     from ..bench import FAMILIES, run_benchmarks
-    from ..memory import ENV, keep_freed_memory
+    from ..memory import ENV, _from_environment
 
     # The benchmarks run with freed memory kept (diffphong.memory), in this process and in
     # their worker processes, unless DIFFPHONG_KEEP_MEMORY says otherwise.
     os.environ.setdefault(ENV, "1")
-    if os.environ[ENV].strip().lower() in ("1", "true", "yes", "on"):
-        keep_freed_memory()
+    _from_environment()
 
     names = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = [n for n in names if n not in FAMILIES]
