@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import programs
 from .blend import blend_hard, blend_soft
 from .camera import view_to_screen, world_to_view
 from .clip import clip_faces, unclipped_faces
@@ -60,12 +61,19 @@ def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float
     return blend_hard(fragments, colours, scene.background)
 
 
-@eqx.filter_jit
-def _render_jit(scene: Scene, caps: Capacities):
+def _render_impl(scene: Scene, caps: Capacities):
     TRACE_COUNTS["render"] += 1
     geometry = scene_geometry(scene)
     fragments, stats = _rasterize_impl(scene, geometry, caps)
     return _shade_impl(scene, geometry, fragments), stats
+
+
+_render_jit = eqx.filter_jit(_render_impl)
+
+
+def _render_program(scene: Scene, caps: Capacities):
+    # with a persistent cache folder, a program stored by an earlier process (programs.py)
+    return programs.run("render", _render_impl, _render_jit, scene, caps)
 
 
 @eqx.filter_jit
@@ -237,7 +245,7 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
 
 def render(scene: Scene, capacities: Capacities | None = None) -> Float[Array, "H W 3"]:
     """Renders `scene` to a (height, width, 3) linear-RGB image (differentiable)."""
-    image, _ = _run_binned(_render_jit, scene, capacities)
+    image, _ = _run_binned(_render_program, scene, capacities)
     return image
 
 

@@ -55,9 +55,12 @@ def compile_table(quick: bool) -> Table:
     folder = tempfile.mkdtemp(prefix="diffphong-bench-cache-")
     try:
         for mode in ("hard", "soft"):
-            for label in ("cold (empty cache)", "warm (persistent cache)"):
+            for label, stored in (("cold (empty cache)", True),
+                                  ("warm, XLA executable only", False),
+                                  ("warm, stored program + executable", True)):
                 r = run_worker({"subdivisions": sub, "width": side, "height": side,
-                                "mode": mode, "k": 8, "repeats": 3, "cache_dir": folder})
+                                "mode": mode, "k": 8, "repeats": 3, "cache_dir": folder,
+                                "program_cache": stored})
                 if "error" in r:
                     table.add(mode, None, f"{side}x{side}", label, None, None, None, None,
                               r["error"])
@@ -67,6 +70,10 @@ def compile_table(quick: bool) -> Table:
                           r["forward_first_s"] - r["forward_s"], "")
     finally:
         shutil.rmtree(folder, ignore_errors=True)
-    table.notes.append("each row is a fresh process; the warm row reuses the cache the cold "
+    table.notes.append("each row is a fresh process; the warm rows reuse the cache the cold "
                        "row of the same mode wrote (cli.enable_compile_cache)")
+    table.notes.append("XLA executable only: JAX's persistent cache alone "
+                       "(DIFFPHONG_PROGRAM_CACHE=0), so the process traces and lowers the "
+                       "render before it finds the executable; stored program: also the "
+                       "lowered program diffphong.programs stored, so it does neither")
     return table

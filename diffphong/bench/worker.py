@@ -22,6 +22,8 @@ def _rss_mib() -> float:
 def main(spec: dict) -> dict:
     if spec.get("cache_dir"):
         os.environ["DIFFPHONG_CACHE_DIR"] = spec["cache_dir"]
+    if "program_cache" in spec:
+        os.environ["DIFFPHONG_PROGRAM_CACHE"] = "1" if spec["program_cache"] else "0"
     import jax
 
     if spec.get("x64"):

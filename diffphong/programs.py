@@ -1,0 +1,259 @@
+"""Rendering programs that outlive the process: a second run skips tracing and lowering.
+
+JAX's persistent compilation cache (`cli.enable_compile_cache`) saves XLA's compile, but
+each new process still traces the render in Python and lowers it to StableHLO before it
+can look the executable up. On the 2-core machine of BENCHMARKS.md that was 0.5-0.8 s of
+tracing and 0.4-0.5 s of lowering for the 256x256 hard frame of 20,480 faces: most of a
+cached first call of 1.5 s. This module keeps the lowered program itself (`jax.export`'s
+serialization) beside JAX's cache, under a key of everything that determines it. A later
+process deserializes it (milliseconds) and goes straight to JAX's executable lookup.
+
+The key holds:
+- the entry point's name;
+- a digest of this package's source files;
+- the versions of jax, jaxlib, equinox and numpy;
+- the backend and its device kind;
+- JAX's configuration, except the options that only log or cache;
+- the pytree structure with every static field (face indices by content digest);
+- the shape and dtype of every array leaf;
+- the static arguments (the binning capacities).
+
+A structure that holds a static value this module cannot put into a key exactly (any type
+it does not list) is never stored: it takes the ordinary `jax.jit` path. The store is on
+whenever JAX's persistent cache has a folder (the command line sets one) and
+`DIFFPHONG_PROGRAM_CACHE` is not `0`. It is used only for concrete calls: under an outer
+`jit`, `grad` or `vmap` the caller traces the render as before.
+
+The files are `<JAX cache folder>/diffphong-programs/<entry>-<digest>.jaxexport`. Each
+holds its full key ahead of the program, and is checked against it on load. A file that
+does not load (truncated, another version) is treated as absent and replaced.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import os
+import struct
+import sys
+import threading
+
+import jax
+import numpy as np
+
+__all__ = ["enabled", "folder", "run", "clear_loaded"]
+
+_MAGIC = b"diffphong-program\x00"
+_SUFFIX = ".jaxexport"
+_LOCK = threading.Lock()
+_LOADED: dict = {}  # fast in-process key -> a jitted callable of the array leaves, or None
+_ENVIRONMENT: list = []  # the process-wide part of the key, computed once
+# configuration options that only log, dump, cache or time out: they never change a program
+_CONFIG_SKIP = ("log", "dump", "cache", "traceback", "pprint", "explain", "timeout",
+                "debug_log_modules", "source_url")
+STATS = {"stored": 0, "loaded": 0, "unusable": 0}  # counters, for tests and the bench
+
+
+class Uncacheable(Exception):
+    """A static value that cannot be put into a key exactly."""
+
+
+def enabled() -> bool:
+    return bool(jax.config.jax_compilation_cache_dir) and \
+        os.environ.get("DIFFPHONG_PROGRAM_CACHE", "1").strip().lower() not in ("0", "off", "false", "no")
+
+
+def folder() -> str:
+    return os.path.join(os.fspath(jax.config.jax_compilation_cache_dir), "diffphong-programs")
+
+
+def clear_loaded() -> None:
+    """Forgets the programs this process has loaded (a new process, as far as the store goes)."""
+    with _LOCK:
+        _LOADED.clear()
+
+
+def _canon(x):
+    """`x` as nested tuples of str/int/float/bool/None whose repr tells apart every two values
+    that could trace differently; raises Uncacheable for a type not listed here."""
+    from .scene import MeshPath, StaticArray
+
+    if x is None or isinstance(x, (bool, int, float, str, bytes)) and not isinstance(x, MeshPath):
+        return (type(x).__name__, x)
+    if isinstance(x, MeshPath):  # file-name metadata; all MeshPaths are equal in a structure
+        return ("MeshPath",)
+    if isinstance(x, StaticArray):
+        return ("StaticArray",) + tuple(x._key)
+    if isinstance(x, np.ndarray):
+        return ("ndarray", x.shape, str(x.dtype),
+                hashlib.blake2b(np.ascontiguousarray(x).tobytes(), digest_size=16).hexdigest())
+    if isinstance(x, np.generic):
+        return ("npscalar", str(x.dtype), x.item())
+    if isinstance(x, enum.Enum):
+        return ("enum", type(x).__qualname__, x.name)
+    if isinstance(x, (tuple, list)):
+        name = type(x).__qualname__
+        if type(x) not in (tuple, list) and not hasattr(type(x), "_fields"):
+            raise Uncacheable(name)  # a sequence type whose meaning a tuple would lose
+        return (name,) + tuple(_canon(v) for v in x)
+    if isinstance(x, dict):
+        return ("dict",) + tuple((_canon(k), _canon(v)) for k, v in sorted(x.items(), key=repr))
+    if type(x).__module__.startswith("equinox") and repr(x) == "Missing":
+        return ("Missing",)  # equinox's marker for a module without wrapper fields
+    raise Uncacheable(f"{type(x).__module__}.{type(x).__qualname__}")
+
+
+def _canon_tree(treedef):
+    data = treedef.node_data()
+    if data is None:
+        return "*"
+    kind, aux = data
+    return (f"{kind.__module__}.{kind.__qualname__}", _canon(aux),
+            tuple(_canon_tree(c) for c in treedef.children()))
+
+
+def _source_digest() -> str:
+    root = os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha256()
+    for folder_, dirs, files in os.walk(root):
+        dirs.sort()
+        for name in sorted(files):
+            if name.endswith(".py"):
+                path = os.path.join(folder_, name)
+                digest.update(os.path.relpath(path, root).encode())
+                with open(path, "rb") as f:
+                    digest.update(f.read())
+    return digest.hexdigest()
+
+
+def _config():
+    values = jax.config.values
+    return tuple((k, repr(values[k])) for k in sorted(values)
+                 if not any(s in k for s in _CONFIG_SKIP))
+
+
+def _environment():
+    if not _ENVIRONMENT:
+        import equinox
+        import jaxlib
+
+        device = jax.devices()[0]
+        _ENVIRONMENT.append((("source", _source_digest()), ("jax", jax.__version__),
+                             ("jaxlib", jaxlib.__version__), ("equinox", equinox.__version__),
+                             ("numpy", np.__version__), ("python", sys.version_info[:2]),
+                             ("platform", device.platform), ("device", device.device_kind)))
+    return _ENVIRONMENT[0]
+
+
+def _register_outputs():
+    from .raster import RasterStats
+
+    try:
+        jax.export.register_namedtuple_serialization(
+            RasterStats, serialized_name="diffphong.raster.RasterStats")
+    except ValueError:
+        pass  # registered already (this module imported twice, as in a reload)
+
+
+def _split(scene):
+    leaves, treedef = jax.tree_util.tree_flatten(scene)
+    arrays, statics, where = [], [], []
+    for leaf in leaves:
+        if isinstance(leaf, jax.Array):
+            where.append(True)
+            arrays.append(leaf)
+        else:
+            where.append(False)
+            statics.append(leaf)
+    return arrays, statics, tuple(where), treedef
+
+
+def _read(path: str, header: bytes):
+    try:
+        with open(path, "rb") as f:
+            blob = f.read()
+    except OSError:
+        return None
+    try:
+        if not blob.startswith(_MAGIC):
+            raise ValueError("not a diffphong program")
+        (length,) = struct.unpack_from("<Q", blob, len(_MAGIC))
+        start = len(_MAGIC) + 8
+        if blob[start:start + length] != header:
+            raise ValueError("another key")
+        return jax.export.deserialize(bytearray(blob[start + length:]))
+    except Exception:  # noqa: BLE001 - any unreadable file is a miss, rewritten below
+        STATS["unusable"] += 1
+        return None
+
+
+def _write(path: str, header: bytes, payload: bytes) -> None:
+    from .atomic import atomic_write
+
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with atomic_write(path) as f:
+            f.write(_MAGIC + struct.pack("<Q", len(header)) + header + payload)
+        STATS["stored"] += 1
+    except Exception:  # noqa: BLE001 - a read-only or full cache folder: run without storing
+        pass
+
+
+def _load_or_export(entry, impl, arrays, statics, where, treedef, extra):
+    try:
+        key = (("entry", entry), _environment(), ("config", _config()),
+               ("tree", _canon_tree(treedef)), ("statics", tuple(_canon(s) for s in statics)),
+               ("arrays", tuple((a.shape, str(a.dtype), bool(a.weak_type)) for a in arrays)),
+               ("extra", tuple(_canon(e) for e in extra)))
+    except Uncacheable:
+        return None
+    header = repr(key).encode()
+    path = os.path.join(folder(), f"{entry}-{hashlib.sha256(header).hexdigest()[:32]}{_SUFFIX}")
+    exported = _read(path, header)
+    if exported is not None:
+        STATS["loaded"] += 1
+        return jax.jit(exported.call)
+
+    def body(array_leaves):
+        it_a, it_s = iter(array_leaves), iter(statics)
+        leaves = [next(it_a) if w else next(it_s) for w in where]
+        return impl(jax.tree_util.tree_unflatten(treedef, leaves), *extra)
+
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in arrays]
+    try:
+        exported = jax.export.export(jax.jit(body))(specs)
+        payload = exported.serialize()
+    except Exception:  # noqa: BLE001 - not exportable: the ordinary path traces it (and raises
+        return None    # there whatever error tracing raises)
+    _write(path, header, bytes(payload))
+    return jax.jit(exported.call)
+
+
+def run(entry: str, impl, fallback, scene, *extra):
+    """`impl(scene, *extra)` through a stored program when the store is on and `scene` is
+    concrete; otherwise (or for a structure that cannot be keyed) `fallback(scene, *extra)`,
+    the entry's ordinary jitted function."""
+    if not enabled():
+        return fallback(scene, *extra)
+    arrays, statics, where, treedef = _split(scene)
+    if any(isinstance(a, jax.core.Tracer) for a in arrays) or \
+            any(isinstance(s, jax.core.Tracer) for s in statics):
+        return fallback(scene, *extra)
+    try:
+        fast = (entry, treedef, where, tuple((a.shape, a.dtype, a.weak_type) for a in arrays),
+                tuple(_canon(s) for s in statics), extra, tuple(jax.config.values.items()))
+        hash(fast)
+    except (Uncacheable, TypeError):
+        return fallback(scene, *extra)
+    with _LOCK:
+        program = _LOADED.get(fast, False)
+    if program is False:
+        program = _load_or_export(entry, impl, arrays, statics, where, treedef, extra)
+        with _LOCK:
+            _LOADED[fast] = program
+    if program is None:
+        return fallback(scene, *extra)
+    return program(arrays)
+
+
+_register_outputs()
