@@ -8,6 +8,7 @@ from .memory import _from_environment
 
 _from_environment()  # before JAX allocates: see diffphong.memory
 
+from .cli import enable_compile_cache
 from .errors import DiffphongError
 from .gradcheck import GradcheckReport, gradcheck
 from .images import read_image, write_image
@@ -18,7 +19,8 @@ from .scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject, l
                     save_scene, scene_from_dict, scene_to_dict)
 
 __all__ = [
-    "Camera", "Capacities", "DiffphongError", "Fragments", "GradcheckReport", "gradcheck",
+    "Camera", "Capacities", "DiffphongError", "enable_compile_cache", "Fragments",
+    "GradcheckReport", "gradcheck",
     "keep_freed_memory", "Light", "Material", "Mesh", "Raster",
     "Scene", "SceneObject", "load_scene", "rasterize", "read_image", "render", "save_scene",
     "scene_from_dict", "scene_to_dict", "shade_fragments", "write_image",

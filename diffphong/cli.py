@@ -50,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def enable_compile_cache() -> None:
-    """JAX's persistent compilation cache, so that a second run of a scene does not recompile."""
+    """JAX's persistent compilation cache (`~/.cache/diffphong/jax` or `DIFFPHONG_CACHE_DIR`)
+    and, beside it, stored render programs (`diffphong.programs`): a second run of a scene
+    structure neither recompiles nor retraces its render."""
     import jax
 
     folder = os.environ.get("DIFFPHONG_CACHE_DIR",
