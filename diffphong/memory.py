@@ -51,6 +51,8 @@ _M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
 TRIM_THRESHOLD = 2**31 - 1
 
 _kept = False
+#: how many times the watcher has handed freed memory back (a one-element list)
+TRIMS = [0]
 _watcher: threading.Thread | None = None
 
 
@@ -100,6 +102,7 @@ def _watch(libc, cap: int) -> None:
         time.sleep(WATCH_INTERVAL)
         if resident_free(libc) > cap:
             trim(0)  # gives back the free pages, in the middle of the heap too
+            TRIMS[0] += 1
 
 
 def keep_freed_memory() -> bool:

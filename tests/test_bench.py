@@ -137,8 +137,8 @@ def test_bench_quick_families_without_a_test_of_their_own(tmp_path):
     assert main(["--no-compile-cache", "bench", "--quick", "--only",
                  "speed_error,scaling,profile", "--out", str(out)]) == 0
     md = (out / "bench.md").read_text()
-    # 2 cases x hard, soft; compile: 3 rows (cold, two warm) x hard, soft
-    counts = {"scaling_faces": 4, "scaling_pixels": 4, "compile": 6}
+    # 2 cases x hard, soft; compile: 4 rows (cold and warm, two ways) x hard, soft
+    counts = {"scaling_faces": 4, "scaling_pixels": 4, "compile": 8}
     for name in ("speed_error", "scaling_faces", "scaling_pixels", "compile", "profile"):
         rows = list(csv.reader(io.StringIO((out / f"{name}.csv").read_text())))
         assert len(rows) > 1, name

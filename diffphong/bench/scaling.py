@@ -55,9 +55,12 @@ def compile_table(quick: bool) -> Table:
     folder = tempfile.mkdtemp(prefix="diffphong-bench-cache-")
     try:
         for mode in ("hard", "soft"):
-            for label, stored in (("cold (empty cache)", True),
-                                  ("warm, XLA executable only", False),
-                                  ("warm, stored program + executable", True)):
+            # the stored program lowers to another module than the ordinary path's, so each
+            # way has its own cold row: the warm row finds what its cold row wrote
+            for label, stored in (("cold, XLA cache only", False),
+                                  ("warm, XLA cache only", False),
+                                  ("cold, XLA cache + stored program", True),
+                                  ("warm, XLA cache + stored program", True)):
                 r = run_worker({"subdivisions": sub, "width": side, "height": side,
                                 "mode": mode, "k": 8, "repeats": 3, "cache_dir": folder,
                                 "program_cache": stored})
@@ -72,8 +75,9 @@ def compile_table(quick: bool) -> Table:
         shutil.rmtree(folder, ignore_errors=True)
     table.notes.append("each row is a fresh process; the warm rows reuse the cache the cold "
                        "row of the same mode wrote (cli.enable_compile_cache)")
-    table.notes.append("XLA executable only: JAX's persistent cache alone "
-                       "(DIFFPHONG_PROGRAM_CACHE=0), so the process traces and lowers the "
-                       "render before it finds the executable; stored program: also the "
-                       "lowered program diffphong.programs stored, so it does neither")
+    table.notes.append("XLA cache only: JAX's persistent cache alone "
+                       "(DIFFPHONG_PROGRAM_CACHE=0), so a warm process still traces and lowers "
+                       "the render before it finds the executable; + stored program: the "
+                       "command line's default, the lowered program that diffphong.programs "
+                       "stored is loaded instead, so a warm process does neither")
     return table
