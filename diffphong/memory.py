@@ -25,9 +25,11 @@ faces peaked at 8.2 GiB, against 5.5 GiB with the allocator's defaults.
 
 It is opt-in: `diffphong.keep_freed_memory()` before the work, or DIFFPHONG_KEEP_MEMORY=1
 before `import diffphong`. `diffphong bench` turns it on (its tables record it) unless
-DIFFPHONG_KEEP_MEMORY=0. Not the default: the test suite, one long process that compiles
-hundreds of programs, used 24 min of CPU with it against 9 min without (BENCHMARKS.md), for a
-cause not yet found (a single compile does not use more CPU with it).
+DIFFPHONG_KEEP_MEMORY=0. Not the default: the single arena that removes the faults makes
+XLA's compile threads share one lock. Compiling four small scenes took 18% more CPU with it
+(means of 112.8 against 95.3 s), and a process that compiled 54 programs 713 against 610 s
+(BENCHMARKS.md, "2026-12-17"). The cap's watcher never trimmed there. Two or four arenas
+removed the faults only in some processes.
 Elsewhere than glibc it does nothing.
 """
 
