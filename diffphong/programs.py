@@ -202,7 +202,8 @@ def _write(path: str, header: bytes, payload: bytes) -> None:
 def _load_or_export(entry, impl, arrays, statics, where, treedef, extra):
     try:
         key = (("entry", entry), _environment(), ("config", _config()),
-               ("tree", _canon_tree(treedef)), ("statics", tuple(_canon(s) for s in statics)),
+               ("tree", _canon_tree(treedef)), ("array leaves", where),
+               ("statics", tuple(_canon(s) for s in statics)),
                ("arrays", tuple((a.shape, str(a.dtype), bool(a.weak_type)) for a in arrays)),
                ("extra", tuple(_canon(e) for e in extra)))
     except Uncacheable:

@@ -146,3 +146,20 @@ def test_a_second_process_loads_the_program_the_first_stored(tmp_path):
     assert second["traces"] == 0 and second["stats"]["loaded"] == 1
     assert second["bytes"] == first["bytes"] and first["sum"] > 1.0
     assert len(list((tmp_path / "cache" / "diffphong-programs").glob("render-*.jaxexport"))) == 1
+
+
+def test_the_key_holds_where_the_array_leaves_are(store):
+    """Two pytrees of one structure with the same static values and array shapes, in other
+    places: the second must not load the first one's program."""
+    import jax.numpy as jnp
+
+    def impl(tree):  # the static string's place decides what is computed
+        return tree[1] * 3.0 if isinstance(tree[0], str) else tree[0] * 2.0
+
+    a = jnp.arange(4.0)
+    first = programs.run("test-places", impl, impl, (a, "x"))
+    programs.clear_loaded()
+    second = programs.run("test-places", impl, impl, ("x", a))
+    np.testing.assert_array_equal(np.asarray(first), 2.0 * np.arange(4.0))
+    np.testing.assert_array_equal(np.asarray(second), 3.0 * np.arange(4.0))
+    assert len(list(store.glob("test-places-*.jaxexport"))) == 2
