@@ -1,7 +1,31 @@
-"""Shared fixtures. `x64` runs a test with float64 everywhere (load scenes inside the test)."""
+"""Shared fixtures. `x64` runs a test with float64 everywhere (load scenes inside the test).
 
-import jax
-import pytest
+The whole session, and every process it starts, runs with the same settings, whatever test
+comes first. Before, an in-process `diffphong bench` turned on JAX's persistent cache and
+freed memory kept for every test after it, and a warm cache took the default suite from 910 s
+to 493 s (2026-12-17).
+- JAX's persistent compilation cache is on from the start, in a folder of the tests' own
+  (`DIFFPHONG_CACHE_DIR`, by default `~/.cache/diffphong/jax-tests`), so a rerun recompiles
+  only what changed.
+- Stored render programs (diffphong/programs.py) are off, so that trace counts mean what the
+  tests say; tests/test_programs.py turns them on where it tests them.
+- Freed memory is not kept (diffphong/memory.py; tests/test_memory_reuse.py sets it per
+  process).
+"""
+
+import os
+
+os.environ.setdefault("DIFFPHONG_CACHE_DIR", os.path.join(
+    os.path.expanduser("~"), ".cache", "diffphong", "jax-tests"))
+os.environ.setdefault("DIFFPHONG_PROGRAM_CACHE", "0")
+os.environ.setdefault("DIFFPHONG_KEEP_MEMORY", "0")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from diffphong.cli import enable_compile_cache  # noqa: E402
+
+enable_compile_cache()
 
 
 @pytest.fixture

@@ -21,6 +21,7 @@ programs = importlib.import_module("diffphong.programs")
 @pytest.fixture
 def store(tmp_path, monkeypatch):
     """The store on, in a folder of its own (JAX's own persistent cache stays as it is)."""
+    monkeypatch.setenv("DIFFPHONG_PROGRAM_CACHE", "1")  # conftest turns them off elsewhere
     monkeypatch.setattr(programs, "enabled",
                         lambda: os.environ.get("DIFFPHONG_PROGRAM_CACHE", "1") != "0")
     monkeypatch.setattr(programs, "folder", lambda: str(tmp_path / "programs"))
@@ -135,7 +136,7 @@ print(json.dumps({"traces": render_module.TRACE_COUNTS["render"], "stats": progr
 
 def test_a_second_process_loads_the_program_the_first_stored(tmp_path):
     env = dict(os.environ, DIFFPHONG_CACHE_DIR=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
-    env.pop("DIFFPHONG_PROGRAM_CACHE", None)
+    env.pop("DIFFPHONG_PROGRAM_CACHE", None)  # the command line's default: stored programs on
     runs = []
     for _ in range(2):
         out = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True,
