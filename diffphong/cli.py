@@ -97,9 +97,21 @@ def _install_signal_and_warning_handlers():
         for signum in (signal.SIGTERM, signal.SIGINT):
             previous[signum] = signal.signal(signum, _terminate)
     warnings.showwarning = _one_line_warning
+    previous_unraisable = sys.unraisablehook
+
+    def quiet_interrupt(unraisable):
+        # Ctrl-C or SIGTERM that lands in a finalizer or a garbage-collection callback (JAX's
+        # `_xla_gc_callback`) is dropped by Python with a printed traceback; the stop is
+        # recorded (request_stop) and the run still ends with the one `error:` line
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            return
+        previous_unraisable(unraisable)
+
+    sys.unraisablehook = quiet_interrupt
 
     def restore():
         warnings.showwarning = previous_warning
+        sys.unraisablehook = previous_unraisable
         for signum, handler in previous.items():
             signal.signal(signum, handler)
         request_stop(False)
