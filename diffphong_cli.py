@@ -7,12 +7,16 @@ it is set here first (a user's own TF_CPP_MIN_LOG_LEVEL wins).
 """
 
 import os
+import sys
 
 
 def main():
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    from diffphong.cli import main as cli_main
-
+    try:
+        from diffphong.cli import main as cli_main
+    except ValueError as exc:  # a bad DIFFPHONG_* switch, read when diffphong loads
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
     return cli_main()
 
 

@@ -41,6 +41,8 @@ import os
 import threading
 import time
 
+from .environment import flag
+
 __all__ = ["ENV", "ENV_MAX", "cap_bytes", "keep_freed_memory", "kept"]
 
 ENV = "DIFFPHONG_KEEP_MEMORY"
@@ -136,5 +138,5 @@ def kept() -> bool:
 
 
 def _from_environment() -> None:
-    if os.environ.get(ENV, "").strip().lower() in ("1", "true", "yes", "on"):
+    if flag(ENV, False):
         keep_freed_memory()

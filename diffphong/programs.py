@@ -21,7 +21,7 @@ The key holds:
 A structure that holds a static value this module cannot put into a key exactly (any type
 it does not list) is never stored: it takes the ordinary `jax.jit` path. The store is on
 whenever JAX's persistent cache has a folder (the command line sets one) and
-`DIFFPHONG_PROGRAM_CACHE` is not `0`. It is used only for concrete calls: under an outer
+`DIFFPHONG_PROGRAM_CACHE` is not off (`0`; diffphong.environment). It is used only for concrete calls: under an outer
 `jit`, `grad` or `vmap` the caller traces the render as before.
 
 The files are `<JAX cache folder>/diffphong-programs/<entry>-<digest>.jaxexport`. Each
@@ -41,6 +41,8 @@ import threading
 import jax
 import numpy as np
 
+from .environment import flag
+
 __all__ = ["enabled", "folder", "run", "clear_loaded"]
 
 _MAGIC = b"diffphong-program\x00"
@@ -59,8 +61,7 @@ class Uncacheable(Exception):
 
 
 def enabled() -> bool:
-    return bool(jax.config.jax_compilation_cache_dir) and \
-        os.environ.get("DIFFPHONG_PROGRAM_CACHE", "1").strip().lower() not in ("0", "off", "false", "no")
+    return bool(jax.config.jax_compilation_cache_dir) and flag("DIFFPHONG_PROGRAM_CACHE", True)
 
 
 def folder() -> str:

@@ -404,3 +404,31 @@ def test_real_subprocesses(world):
 
 
 _XLA_AOT_LOG = re.compile(r"^[EWI]\d{4} [\d:.]+ +\d+ cpu_aot_loader\.cc:\d+\]")
+
+
+# ------------------------------------------------------------------ environment switches
+
+
+def test_bad_program_cache_switch_is_one_line(world, monkeypatch):
+    """DIFFPHONG_PROGRAM_CACHE is read where the render looks for a stored program: a word
+    that is neither on nor off stops the run with one line naming the variable."""
+    root, good = world
+    monkeypatch.setenv("DIFFPHONG_PROGRAM_CACHE", "sometimes")
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(["render", str(root / "good.json"), "-o", str(root / "out" / "out.png")])
+    _check_failure(root, code, err.getvalue(),
+                   ["DIFFPHONG_PROGRAM_CACHE='sometimes'", "not an on/off switch", "off"])
+
+
+def test_bad_keep_memory_switch_is_one_line(world):
+    """DIFFPHONG_KEEP_MEMORY is read when diffphong loads, before the command line's handler
+    exists: the console entry point reports it as one line too (a fresh process)."""
+    root, good = world
+    env = dict(os.environ, DIFFPHONG_KEEP_MEMORY="maybe")
+    argv = ["render", str(root / "good.json"), "-o", str(root / "out" / "out.png")]
+    proc = subprocess.run([sys.executable, "-c", "import sys, diffphong_cli; "
+                           "sys.exit(diffphong_cli.main())", *argv],
+                          env=env, capture_output=True, text=True, timeout=300)
+    _check_failure(root, proc.returncode, proc.stderr,
+                   ["DIFFPHONG_KEEP_MEMORY='maybe'", "not an on/off switch"])
