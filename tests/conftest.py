@@ -11,6 +11,10 @@ to 493 s (2026-12-17).
   tests say; tests/test_programs.py turns them on where it tests them.
 - Freed memory is not kept (diffphong/memory.py; tests/test_memory_reuse.py sets it per
   process).
+- XLA's C++ log is quiet (`TF_CPP_MIN_LOG_LEVEL=3`, as the command line sets it): with the
+  persistent cache on, XLA logs a harmless "machine feature ... not supported" line for
+  every executable it loads, and those lines would fill a failing test's captured stderr.
+  tests/test_cli_errors.py removes it where it checks that the command line sets it itself.
 """
 
 import os
@@ -19,6 +23,7 @@ os.environ.setdefault("DIFFPHONG_CACHE_DIR", os.path.join(
     os.path.expanduser("~"), ".cache", "diffphong", "jax-tests"))
 os.environ.setdefault("DIFFPHONG_PROGRAM_CACHE", "0")
 os.environ.setdefault("DIFFPHONG_KEEP_MEMORY", "0")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # read when jaxlib loads, just below
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
