@@ -28,7 +28,9 @@ def world_to_view(camera: Camera, points: Float[Array, "... 3"]) -> Float[Array,
     """World points to view space as (x, y, depth) with depth = -z_view (positive in front)."""
     r, u, f = camera_basis(camera)
     d = points - camera.eye
-    return jnp.stack([d @ r, d @ u, d @ f], axis=-1)
+    # products and sums, not `d @ r`: a matrix-vector product is not fused, and would make
+    # the basis and each product kernels of their own
+    return jnp.stack([jnp.sum(d * r, -1), jnp.sum(d * u, -1), jnp.sum(d * f, -1)], axis=-1)
 
 
 def tan_half_fov(camera: Camera) -> Array:

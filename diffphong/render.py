@@ -121,14 +121,10 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
     caps = capacities or _CAPACITY_CACHE.get(key)
     if caps is None:
-        clip = _is_traced(scene) or _crosses_near_or_far(scene)
-        tile = tile_for(scene.raster.mode == "soft")
-        caps = default_capacities((3 if clip else 1) * scene.num_faces, k, clip, tile)
-        if not clip:  # size the binning from the concrete scene: one compilation, not two
-            # from the count alone (with capacities_for's headroom), not floored by the
-            # guess: the sort and the prefix sums cost what the capacity is (the 256x256
-            # hard frame, 20,480 faces: 16,384 pairs instead of 32,768, 4-7% faster)
-            caps = capacities_for(_binning_needs(scene), Capacities(1, 1, tile, clip=False), k)
+        caps = None if _is_traced(scene) else counted_capacities(scene)
+        if caps is None:  # clipped pieces, or a traced scene: a guess, grown on overflow
+            tile = tile_for(scene.raster.mode == "soft")
+            caps = default_capacities(3 * scene.num_faces, k, True, tile)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -140,6 +136,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         return out, caps
     while True:
         out, stats = fn(scene, caps)
+        # read on the host: two int32 scalars, and no eager comparison for JAX to compile
+        stats = jax.device_get(stats)
         if not bool(stats.overflow(caps)):
             _CAPACITY_CACHE[key] = caps
             return out, caps
@@ -174,6 +172,20 @@ def _crosses_near_or_far(scene: Scene) -> bool:
         if np.any(~inside & ~outside):
             return True
     return False
+
+
+def counted_capacities(scene: Scene) -> Capacities | None:
+    """The binning capacities of a concrete scene, counted on the host (`_binning_needs`,
+    with `capacities_for`'s headroom), or None if a face crosses the near or far plane
+    (clipped pieces are not counted there: the caller guesses and grows). From the count
+    alone, not floored by a guess: the sort and the prefix sums cost what the capacity is
+    (the 256x256 hard frame, 20,480 faces: 16,384 pairs instead of 32,768, 4-7% faster).
+    The one place, with `_binning_needs`, where a mode's tile is chosen for a scene."""
+    if _crosses_near_or_far(scene):
+        return None
+    soft = scene.raster.mode == "soft"
+    k = scene.raster.faces_per_pixel if soft else 1
+    return capacities_for(_binning_needs(scene), Capacities(1, 1, tile_for(soft), clip=False), k)
 
 
 def _binning_needs(scene: Scene) -> RasterStats:

@@ -51,7 +51,6 @@ from diffphong.raster import (
     Fragments,
     RasterStats,
     capacities_for,
-    tile_for,
 )
 from diffphong.render import (
     _capacity_key,
@@ -278,13 +277,10 @@ def _rasterize_group(scenes: Sequence[Scene]):
     first = canonicalize(scenes[0])
     key = _capacity_key(first)
     caps = _CAPACITIES.get(key)
-    if caps is None:
-        if _RENDER._crosses_near_or_far(first):  # clipped pieces: what a render of it settles on
+    if caps is None:  # its needs counted on the host (no rasterization), as render does
+        caps = _RENDER.counted_capacities(first)
+        if caps is None:  # clipped pieces: what a render of it settles on
             caps = _RENDER._run_binned(_RENDER._rasterize_jit, first, None)[1]
-        else:  # its exact needs, counted on the host (no rasterization)
-            tile = tile_for(first.raster.mode == "soft")  # the tile _binning_needs counts with
-            caps = capacities_for(_RENDER._binning_needs(first),
-                                  Capacities(1, 1, tile=tile, clip=False), 1)
     stacked = _stack_scenes(scenes)
     while True:
         out = jax.device_get(_raster_pixels(stacked, caps))
