@@ -150,4 +150,13 @@ def test_bench_quick_families_without_a_test_of_their_own(tmp_path):
         assert "| " + " | ".join(rows[0]) + " |" in md, name
     assert {r[0] for r in csv.reader(io.StringIO((out / "profile.csv").read_text()))} >= \
         {"hard", "soft"}
+    # the compile profile (hard only in --quick): a real compile, its kernels attributed
+    rows = list(csv.DictReader(io.StringIO((out / "compile_profile.csv").read_text())))
+    parts = {r["part"]: r for r in rows}
+    total = int(parts["compile, wall"]["kernels"])
+    emitted = [int(r["kernels"]) for r in rows if r["part"].startswith("emission of kernels")]
+    assert {r["mode"] for r in rows} == {"hard"} and total > 20
+    assert emitted and sum(emitted) == total  # every kernel is in exactly one row
+    assert float(parts["kernel emission (MLIR), all threads"]["seconds"]) > 0
+    assert "| " + " | ".join(rows[0]) + " |" in md
     assert (out / "speed_error.png").stat().st_size > 1000

@@ -1,6 +1,7 @@
 """Where a frame's time goes, stage by stage (each stage jitted on its own, its inputs
 precomputed): geometry and culling, the selection pass, the differentiable fragment
-recompute, shading and blending, and the backward passes of the last two."""
+recompute, shading and blending, and the backward passes of the last two. And where the
+render's cold compile goes, phase by phase and kernel by kernel (bench/compile_profile.py)."""
 
 from __future__ import annotations
 
@@ -69,4 +70,51 @@ def run(quick: bool) -> list[Table]:
                       f"clip {caps.clip}")
     table.notes.append("each stage is its own compiled function, so the sum differs a little "
                        "from a whole frame (fusion across stages, one dispatch)")
-    return [table]
+    # --quick: the hard render's compile only (the soft one is as long again)
+    return [table, compile_table(sub, side, ("hard",) if quick else ("hard", "soft"))]
+
+
+def compile_table(sub: int, side: int, modes=("hard", "soft"), top: int = 12) -> Table:
+    """A render's cold compile, by phase and by the source function of each kernel."""
+    from ..render import _CAPACITY_CACHE, _capacity_key, _render_impl, canonicalize, render
+    from ..render import counted_capacities
+    from .compile_profile import profile_compile
+
+    table = Table("compile_profile", "Where a render's cold compile goes (XLA's trace of it)",
+                  ["mode", "faces", "pixels", "part", "kernels", "seconds"])
+    for mode in modes:
+        scene = canonicalize(sphere_scene(sub, side, side, mode=mode, k=8))
+        caps = counted_capacities(scene)  # what render() would compile with
+        if caps is None:  # a face crosses the near or far plane: a render settles them
+            render(scene)
+            caps = _CAPACITY_CACHE[_capacity_key(scene)]
+        lowered = jax.jit(lambda s, caps=caps: _render_impl(s, caps)).lower(scene)
+        prof = profile_compile(lowered)
+        row = lambda part, kernels, seconds: table.add(mode, scene.num_faces, f"{side}x{side}",
+                                                       part, kernels, seconds)
+        row("compile, wall", prof["kernels"], prof["wall_s"])
+        row("compile, CPU (all threads)", None, prof["cpu_s"])
+        if not prof["traced"]:
+            row("XLA's trace: no events from this jaxlib", None, None)
+            continue
+        if not prof["kernels_traced"]:
+            row("no kernel compiled: the compile was served from a cache", None, None)
+            continue
+        for name, seconds in prof["phases"].items():
+            row(name, prof["kernels_traced"] if "emission" in name else None, seconds)
+        ranked = sorted(prof["by_source"].items(), key=lambda kv: -kv[1][1])
+        for source, (kernels, seconds) in ranked[:top]:
+            row(f"emission of kernels from {source}", kernels, seconds)
+        rest = ranked[top:]
+        if rest:
+            row(f"emission of kernels from {len(rest)} other functions",
+                sum(k for _, (k, _) in rest), sum(t for _, (_, t) in rest))
+    table.notes.append("the render's program compiled once more with JAX's persistent cache "
+                       "off, under jax.profiler; phases and per-kernel times are XLA's own trace "
+                       "events (FusionCompiler::Compile per kernel, JitCompiler::Compile for "
+                       "LLVM's machine code), summed over threads where the emission says so")
+    table.notes.append("a kernel's source is the innermost diffphong function that most of its "
+                       "operations were traced in (the HLO's StackFrames); '?' marks kernels "
+                       "with no location, which XLA's own rewrites make (a cumulative sum "
+                       "becomes a tree of reduce-windows)")
+    return table
