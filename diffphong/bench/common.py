@@ -242,6 +242,8 @@ def run_worker(spec: dict, timeout: float = 900.0) -> dict:
     """Runs one measurement in a fresh Python (bench/worker.py): cold compile times and the
     peak memory of exactly that case. Returns the worker's JSON, or {"error": ...}."""
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    if "keep_memory" in spec:  # read when the worker imports diffphong, so set it here
+        env["DIFFPHONG_KEEP_MEMORY"] = "1" if spec["keep_memory"] else "0"
     try:
         proc = subprocess.run([sys.executable, "-m", "diffphong.bench.worker", json.dumps(spec)],
                               capture_output=True, text=True, timeout=timeout, env=env)

@@ -63,7 +63,7 @@ def compile_table(quick: bool) -> Table:
                                   ("warm, XLA cache + stored program", True)):
                 r = run_worker({"subdivisions": sub, "width": side, "height": side,
                                 "mode": mode, "k": 8, "repeats": 3, "cache_dir": folder,
-                                "program_cache": stored})
+                                "program_cache": stored, "keep_memory": False})
                 if "error" in r:
                     table.add(mode, None, f"{side}x{side}", label, None, None, None, None,
                               r["error"])
@@ -75,6 +75,10 @@ def compile_table(quick: bool) -> Table:
         shutil.rmtree(folder, ignore_errors=True)
     table.notes.append("each row is a fresh process; the warm rows reuse the cache the cold "
                        "row of the same mode wrote (cli.enable_compile_cache)")
+    table.notes.append("with a user's default settings: freed memory is not kept "
+                       "(DIFFPHONG_KEEP_MEMORY=0, whatever the bench runs with), because the "
+                       "single malloc arena that keeping needs costs compiles about 18% more CPU "
+                       "(BENCHMARKS.md, 2026-12-17)")
     table.notes.append("XLA cache only: JAX's persistent cache alone "
                        "(DIFFPHONG_PROGRAM_CACHE=0), so a warm process still traces and lowers "
                        "the render before it finds the executable; + stored program: the "
