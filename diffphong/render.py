@@ -122,7 +122,7 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     caps = capacities or _CAPACITY_CACHE.get(key)
     if caps is None:
         caps = None if _is_traced(scene) else counted_capacities(scene)
-        if caps is None:  # clipped pieces, or a traced scene: a guess, grown on overflow
+        if caps is None:  # a traced scene: a guess (an overflow is an error there)
             tile = tile_for(scene.raster.mode == "soft")
             caps = default_capacities(3 * scene.num_faces, k, True, tile)
     if _is_traced(scene):
@@ -159,30 +159,33 @@ def _host_views(scene: Scene):
         yield np.stack([d @ r, d @ u, d @ f], -1)[obj.mesh.faces.array]
 
 
-def _crosses_near_or_far(scene: Scene) -> bool:
-    """Whether any face of the (concrete) scene crosses the near or far plane (NumPy, before
-    tracing: a scene that needs no clipping compiles without it)."""
-    near, far = float(scene.camera.near), float(scene.camera.far)
-    slack = 1e-5 * max(1.0, abs(far))  # float32 rounding of the traced depths
-    for view in _host_views(scene):
+def _crossing_faces(views, near: float, far: float) -> int:
+    """How many faces of the views (`_host_views`) cross the near or far plane, or come within
+    float32 rounding of the traced depths of crossing one."""
+    slack = 1e-5 * max(1.0, abs(far))
+    crossing = 0
+    for view in views:
         d = view[..., 2]
         lo, hi = d.min(1), d.max(1)
         outside = (hi < near - slack) | (lo > far + slack)
         inside = (lo >= near + slack) & (hi <= far - slack)
-        if np.any(~inside & ~outside):
-            return True
-    return False
+        crossing += int(np.sum(~inside & ~outside))
+    return crossing
 
 
-def counted_capacities(scene: Scene) -> Capacities | None:
+def _crosses_near_or_far(scene: Scene) -> bool:
+    """Whether any face of the (concrete) scene crosses the near or far plane (NumPy, before
+    tracing: a scene that needs no clipping compiles without it)."""
+    return _crossing_faces(_host_views(scene), float(scene.camera.near), float(scene.camera.far)) > 0
+
+
+def counted_capacities(scene: Scene) -> Capacities:
     """The binning capacities of a concrete scene, counted on the host (`_binning_needs`,
-    with `capacities_for`'s headroom), or None if a face crosses the near or far plane
-    (clipped pieces are not counted there: the caller guesses and grows). From the count
-    alone, not floored by a guess: the sort and the prefix sums cost what the capacity is
-    (the 256x256 hard frame, 20,480 faces: 16,384 pairs instead of 32,768, 4-7% faster).
-    The one place, with `_binning_needs`, where a mode's tile is chosen for a scene."""
-    if _crosses_near_or_far(scene):
-        return None
+    with `capacities_for`'s headroom; clipping on if a face crosses the near or far plane).
+    From the count alone, not floored by a guess: the sort and the prefix sums cost what
+    the capacity is (the 256x256 hard frame, 20,480 faces: 16,384 pairs instead of 32,768,
+    4-7% faster). The one place, with `_binning_needs`, where a mode's tile is chosen for a
+    scene."""
     soft = scene.raster.mode == "soft"
     k = scene.raster.faces_per_pixel if soft else 1
     return capacities_for(_binning_needs(scene), Capacities(1, 1, tile_for(soft), clip=False), k)
@@ -190,11 +193,14 @@ def counted_capacities(scene: Scene) -> Capacities | None:
 
 def _binning_needs(scene: Scene) -> RasterStats:
     """What the selection pass will need, computed on the host (NumPy, float64) from a
-    concrete scene in which no face crosses the near or far plane: the (tile, face) pairs and
-    the busiest tile's count, as `raster._bin_pairs` forms them. A first guess that is too
-    small would cost a second compilation (the overflow retry), so the first call of a
-    structure compiles once; rounding differences from the traced float32 values are
-    covered by the headroom of `capacities_for` and, failing that, by the retry."""
+    concrete scene: the (tile, piece) pairs and the busiest tile's count, as
+    `raster._bin_pairs` forms them, and the faces that cross the near or far plane. Where a
+    face crosses one, the pieces are those that `clip.clip_faces` makes (run here in NumPy),
+    as the render will then clip. A first guess that is too small would cost a second
+    compilation (the overflow retry: 19 s instead of 9 for a first soft render of a clipped
+    floor, 2026-12-17), so the first call of a structure compiles once; rounding differences
+    from the traced float32 values are covered by the headroom of `capacities_for` and,
+    failing that, by the retry."""
     cam = scene.camera
     soft = scene.raster.mode == "soft"
     width, height, tile = scene.width, scene.height, tile_for(soft)
@@ -204,9 +210,16 @@ def _binning_needs(scene: Scene) -> RasterStats:
     near, far = float(cam.near), float(cam.far)
     hist = np.zeros((nty + 1, ntx + 1), np.int64)
     pairs = 0
-    for view in _host_views(scene):
+    views = list(_host_views(scene))
+    crossing = _crossing_faces(views, near, far)
+    for view in views:
+        if crossing:  # the render clips every face: its pieces (an inside face is piece 0)
+            pieces = clip_faces(view, near, far, xp=np)
+            view, inside = pieces.view, pieces.valid
+        else:
+            depth = view[..., 2]
+            inside = (depth.min(1) >= near) & (depth.max(1) <= far)
         depth = view[..., 2]
-        inside = (depth.min(1) >= near) & (depth.max(1) <= far)
         if cam.projection == "perspective":
             scale = 1.0 / (np.where(depth > 0, depth, 1.0) * np.tan(np.deg2rad(float(cam.fov_y_deg)) / 2))
         else:
@@ -228,7 +241,7 @@ def _binning_needs(scene: Scene) -> RasterStats:
                              (ty1 + 1, tx1 + 1, 1)):  # rectangles as a 2-D difference array
             np.add.at(hist, (ty, tx), sign)
     per_tile = int(np.cumsum(np.cumsum(hist, 0), 1)[:nty, :ntx].max(initial=0))
-    return RasterStats(pairs_needed=pairs, per_tile_needed=per_tile)
+    return RasterStats(pairs_needed=pairs, per_tile_needed=per_tile, crossing=crossing)
 
 
 def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
@@ -239,7 +252,6 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     key = _capacity_key(canonicalize(scene))
     reserved = _RESERVED.get(key)
     if reserved is not None and _CAPACITY_CACHE.get(key) == reserved \
-            and not _crosses_near_or_far(scene) \
             and not bool(_binning_needs(scene).overflow(reserved)):
         # grown before, and this scene fits (counted on the host): nothing to rasterize, so
         # nothing to compile (a concrete rasterization with the grown capacities would be a

@@ -279,8 +279,6 @@ def _rasterize_group(scenes: Sequence[Scene]):
     caps = _CAPACITIES.get(key)
     if caps is None:  # its needs counted on the host (no rasterization), as render does
         caps = _RENDER.counted_capacities(first)
-        if caps is None:  # clipped pieces: what a render of it settles on
-            caps = _RENDER._run_binned(_RENDER._rasterize_jit, first, None)[1]
     stacked = _stack_scenes(scenes)
     while True:
         out = jax.device_get(_raster_pixels(stacked, caps))

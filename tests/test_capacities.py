@@ -72,6 +72,44 @@ def test_one_triangle_by_hand(tmp_path, mode, tile, pairs):
     assert (int(stats.pairs_needed), int(stats.per_tile_needed)) == (pairs, 1)
 
 
+#: scenes with faces that cross the near or far plane: their pieces are clipped on the host
+#: (clip.clip_faces in NumPy) for the count, as the render clips them
+CLIPPED = {
+    "near cut": {"camera": perspective_camera(near=3.0)},
+    "far cut, soft": {"camera": perspective_camera(far=3.8),
+                      "raster": {"mode": "soft", "sigma": 1e-4, "faces_per_pixel": 4}},
+    "both, orthographic": {"camera": orthographic_camera(near=3.0, far=4.0)},
+    "floor behind the eye": {"camera": perspective_camera(eye=(0.0, -0.6, 1.0), fov_y_deg=70.0)},
+}
+
+
+@pytest.mark.parametrize("case", list(CLIPPED))
+def test_host_estimate_of_a_clipped_scene_equals_what_the_selection_pass_needs(tmp_path, case):
+    scene = render_module.canonicalize(_scene(tmp_path, **CLIPPED[case]))
+    assert render_module._crosses_near_or_far(scene)
+    host = render_module._binning_needs(scene)
+    assert host.crossing > 0
+    roomy = Capacities(pairs=1 << 18, per_tile=1024, tile=tile_for(scene.raster.mode == "soft"),
+                       clip=True)
+    _, stats = render_module._render_jit(scene, roomy)
+    assert int(stats.pairs_needed) == host.pairs_needed
+    assert int(stats.per_tile_needed) == host.per_tile_needed
+    # and the count is of the clipped pieces: the unclipped faces would need other numbers
+    caps = render_module.counted_capacities(scene)
+    assert caps.clip and caps.pairs >= host.pairs_needed and caps.per_tile >= host.per_tile_needed
+
+
+def test_first_render_of_a_clipped_structure_compiles_once(tmp_path):
+    """Before the host clipped for its count, a first render of a scene crossing the near
+    plane compiled with a guess, overflowed it, and compiled again."""
+    scene = _scene(tmp_path, camera=perspective_camera(near=3.0),
+                   raster={"mode": "soft", "sigma": 3e-3, "faces_per_pixel": 8})
+    render_module._CAPACITY_CACHE.clear()
+    before = render_module.TRACE_COUNTS["render"]
+    diffphong.render(scene)
+    assert render_module.TRACE_COUNTS["render"] == before + 1
+
+
 def test_first_render_of_a_soft_structure_compiles_once(tmp_path):
     # 5e-3 widens every face's box far beyond the default guess of pairs per tile
     scene = _scene(tmp_path, raster={"mode": "soft", "sigma": 5e-3, "faces_per_pixel": 8})

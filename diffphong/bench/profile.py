@@ -76,18 +76,14 @@ def run(quick: bool) -> list[Table]:
 
 def compile_table(sub: int, side: int, modes=("hard", "soft"), top: int = 12) -> Table:
     """A render's cold compile, by phase and by the source function of each kernel."""
-    from ..render import _CAPACITY_CACHE, _capacity_key, _render_impl, canonicalize, render
-    from ..render import counted_capacities
+    from ..render import _render_impl, canonicalize, counted_capacities
     from .compile_profile import profile_compile
 
     table = Table("compile_profile", "Where a render's cold compile goes (XLA's trace of it)",
                   ["mode", "faces", "pixels", "part", "kernels", "seconds"])
     for mode in modes:
         scene = canonicalize(sphere_scene(sub, side, side, mode=mode, k=8))
-        caps = counted_capacities(scene)  # what render() would compile with
-        if caps is None:  # a face crosses the near or far plane: a render settles them
-            render(scene)
-            caps = _CAPACITY_CACHE[_capacity_key(scene)]
+        caps = counted_capacities(scene)  # what render() compiles with
         lowered = jax.jit(lambda s, caps=caps: _render_impl(s, caps)).lower(scene)
         prof = profile_compile(lowered)
         row = lambda part, kernels, seconds: table.add(mode, scene.num_faces, f"{side}x{side}",
