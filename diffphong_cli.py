@@ -15,6 +15,8 @@ def main():
     try:
         from diffphong.cli import main as cli_main
     except ValueError as exc:  # a bad DIFFPHONG_* switch, read when diffphong loads
+        if type(exc).__module__ != "diffphong.errors":
+            raise  # not bad input: a bug, shown with its traceback
         sys.stderr.write(f"error: {exc}\n")
         return 2
     return cli_main()

@@ -21,8 +21,8 @@ The key holds:
 A structure that holds a static value this module cannot put into a key exactly (any type
 it does not list) is never stored: it takes the ordinary `jax.jit` path. The store is on
 whenever JAX's persistent cache has a folder (the command line sets one) and
-`DIFFPHONG_PROGRAM_CACHE` is not off (`0`; diffphong.environment). It is used only for concrete calls: under an outer
-`jit`, `grad` or `vmap` the caller traces the render as before.
+`DIFFPHONG_PROGRAM_CACHE` is not off (`0`; diffphong.environment). It is used only for
+concrete calls: under an outer `jit`, `grad` or `vmap` the caller traces the render as before.
 
 The files are `<JAX cache folder>/diffphong-programs/<entry>-<digest>.jaxexport`. Each
 holds its full key ahead of the program, and is checked against it on load. A file that

@@ -120,11 +120,11 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     key = _capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
     caps = capacities or _CAPACITY_CACHE.get(key)
-    if caps is None:
-        caps = None if _is_traced(scene) else counted_capacities(scene)
-        if caps is None:  # a traced scene: a guess (an overflow is an error there)
-            tile = tile_for(scene.raster.mode == "soft")
-            caps = default_capacities(3 * scene.num_faces, k, True, tile)
+    if caps is None and _is_traced(scene):  # nothing to count: a guess (overflow: an error)
+        caps = default_capacities(3 * scene.num_faces, k, True,
+                                  tile_for(scene.raster.mode == "soft"))
+    elif caps is None:
+        caps = counted_capacities(scene)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
