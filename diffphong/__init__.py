@@ -1,28 +1,47 @@
 """diffphong: a differentiable renderer for the Phong illumination model, in JAX.
 
-The public API is what this module exports. With DIFFPHONG_KEEP_MEMORY=1, importing it makes
-glibc keep freed memory for reuse (`diffphong.memory`, `keep_freed_memory`).
+The public API is what this module exports; the fitter (`fitting`) and the applications
+(`diffphong_apps`: the command line, the demo, the benchmarks) are built on it alone.
+Importing it loads neither of them, and changes nothing process-wide.
+
+- Scenes: `load_scene`, `save_scene`, `scene_from_dict`, `scene_to_dict`, the pytrees
+  `Scene`, `Camera`, `Light`, `Material`, `Mesh`, `SceneObject`, `Raster`.
+- Rendering: `render`; its halves `rasterize` (-> `Fragments`) and `shade_fragments`.
+- Stages as traceable functions, for programs of one's own (the fitter's): `scene_geometry`
+  (-> `Geometry`, world frame), `rasterize_geometry` (-> `Fragments`, `RasterStats`),
+  `shade_and_blend`, `render_with_capacities`, `phong` (the model at given points), `view_direction`,
+  `safe_normalize`; their binning capacities: `Capacities`, `counted_capacities`,
+  `reserve_capacities`, `grow_until_fits`, `capacity_key`, `canonicalize`.
+- Images: `read_image`, `write_image` (OpenImageIO). Errors: `DiffphongError`.
+- Tools: `gradcheck`; state: `caches`, `clear_caches`, `enable_compile_cache`,
+  `keep_freed_memory`.
 """
 
-from .memory import _from_environment
-
-_from_environment()  # before JAX allocates: see diffphong.memory
-
-from .cli import enable_compile_cache
+from . import caches
+from .binning import counted_capacities
+from .caches import clear_caches, enable_compile_cache
+from .camera import view_direction
 from .errors import DiffphongError
 from .gradcheck import GradcheckReport, gradcheck
 from .images import read_image, write_image
 from .memory import keep_freed_memory
-from .raster import Capacities, Fragments
-from .render import rasterize, render, shade_fragments
-from .scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject, load_scene,
-                    save_scene, scene_from_dict, scene_to_dict)
+from .numerics import safe_normalize
+from .raster import Capacities, Fragments, RasterStats
+from .render import (canonicalize, capacity_key, grow_until_fits, rasterize, rasterize_geometry,
+                     render, render_with_capacities, reserve_capacities, shade_and_blend,
+                     shade_fragments)
+from .scene import (FREE_NAMES, Camera, Light, Material, Mesh, Raster, Scene, SceneObject,
+                    StaticArray, load_scene, save_scene, scene_from_dict, scene_to_dict)
+from .shading import Geometry, phong, scene_geometry
 
 __all__ = [
-    "Camera", "Capacities", "DiffphongError", "enable_compile_cache", "Fragments",
-    "GradcheckReport", "gradcheck",
-    "keep_freed_memory", "Light", "Material", "Mesh", "Raster",
-    "Scene", "SceneObject", "load_scene", "rasterize", "read_image", "render", "save_scene",
-    "scene_from_dict", "scene_to_dict", "shade_fragments", "write_image",
+    "Camera", "Capacities", "DiffphongError", "FREE_NAMES", "Fragments", "Geometry",
+    "GradcheckReport", "Light", "Material", "Mesh", "Raster", "RasterStats", "Scene",
+    "SceneObject", "StaticArray", "caches", "canonicalize", "capacity_key", "clear_caches",
+    "counted_capacities", "enable_compile_cache", "gradcheck", "grow_until_fits",
+    "keep_freed_memory", "load_scene", "phong", "rasterize", "rasterize_geometry",
+    "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize", "save_scene",
+    "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
+    "shade_fragments", "view_direction", "write_image",
 ]
 __version__ = "0.1.0"

@@ -23,12 +23,15 @@ in MiB, by default 1 GiB: `cap_bytes`), hands the free pages back (`malloc_trim`
 caching allocator with a limit does. With a cap of 2.9 GiB the 1024x1024 soft case of 20,480
 faces peaked at 8.2 GiB, against 5.5 GiB with the allocator's defaults.
 
-It is opt-in: `diffphong.keep_freed_memory()` before the work, or DIFFPHONG_KEEP_MEMORY=1
-before `import diffphong`. `diffphong bench` turns it on (its tables record it) unless
-DIFFPHONG_KEEP_MEMORY=0. Not the default: the single arena that removes the faults makes
+It is opt-in, and `import diffphong` never does it: a program calls
+`diffphong.keep_freed_memory()` before the work, or starts a process with the glibc settings
+of `allocator_environment()` in its environment (glibc reads them when it starts, so they
+reach child processes that a caching allocator's call could not). The command line calls it
+with DIFFPHONG_KEEP_MEMORY=1; `diffphong bench` does both for itself and its worker
+processes (its tables record it) unless DIFFPHONG_KEEP_MEMORY=0. Not the default: the single arena that removes the faults makes
 XLA's compile threads share one lock. Compiling four small scenes took 18% more CPU with it
 (means of 112.8 against 95.3 s), and a process that compiled 54 programs 713 against 610 s
-(BENCHMARKS.md, "2026-12-17"). The cap's watcher never trimmed there. Two or four arenas
+(BENCHMARKS.md, "Kept freed memory", 2026-12-17). The cap's watcher never trimmed there. Two or four arenas
 removed the faults only in some processes.
 Elsewhere than glibc it does nothing.
 """
@@ -41,9 +44,8 @@ import os
 import threading
 import time
 
-from .environment import flag
-
-__all__ = ["ENV", "ENV_MAX", "cap_bytes", "keep_freed_memory", "kept"]
+__all__ = ["ENV", "ENV_MAX", "allocator_environment", "cap_bytes", "keep_freed_memory",
+           "kept"]
 
 ENV = "DIFFPHONG_KEEP_MEMORY"
 ENV_MAX = "DIFFPHONG_KEEP_MEMORY_MAX"
@@ -132,11 +134,18 @@ def keep_freed_memory() -> bool:
     return ok
 
 
+def allocator_environment() -> dict[str, str]:
+    """The environment variables through which glibc takes `keep_freed_memory`'s settings in
+    a new process: one arena, no mmap for blocks, and the trim threshold at the cap
+    (`cap_bytes`), which stands in for the watcher there: the heap's top is handed back once
+    more than the cap is free at it."""
+    return {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_MAX_": "0",
+            "MALLOC_TRIM_THRESHOLD_": str(min(cap_bytes(), TRIM_THRESHOLD))}
+
+
 def kept() -> bool:
-    """Whether `keep_freed_memory` has taken effect in this process."""
-    return _kept
-
-
-def _from_environment() -> None:
-    if flag(ENV, False):
-        keep_freed_memory()
+    """Whether freed memory is kept in this process: `keep_freed_memory` has taken effect,
+    or the process started with `allocator_environment()`'s settings."""
+    started = all(os.environ.get(k) == v for k, v in (("MALLOC_ARENA_MAX", "1"),
+                                                       ("MALLOC_MMAP_MAX_", "0")))
+    return _kept or started

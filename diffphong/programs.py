@@ -1,6 +1,6 @@
 """Rendering programs that outlive the process: a second run skips tracing and lowering.
 
-JAX's persistent compilation cache (`cli.enable_compile_cache`) saves XLA's compile, but
+JAX's persistent compilation cache (`caches.enable_compile_cache`) saves XLA's compile, but
 each new process still traces the render in Python and lowers it to StableHLO before it
 can look the executable up. On the 2-core machine of BENCHMARKS.md that was 0.5-0.8 s of
 tracing and 0.4-0.5 s of lowering for the 256x256 hard frame of 20,480 faces: most of a
@@ -41,19 +41,18 @@ import threading
 import jax
 import numpy as np
 
+from .caches import PROGRAM_STATS, PROGRAMS
 from .environment import flag
 
-__all__ = ["enabled", "folder", "run", "clear_loaded"]
+__all__ = ["enabled", "folder", "run"]
 
 _MAGIC = b"diffphong-program\x00"
 _SUFFIX = ".jaxexport"
 _LOCK = threading.Lock()
-_LOADED: dict = {}  # fast in-process key -> a jitted callable of the array leaves, or None
 _ENVIRONMENT: list = []  # the process-wide part of the key, computed once
 # configuration options that only log, dump, cache or time out: they never change a program
 _CONFIG_SKIP = ("log", "dump", "cache", "traceback", "pprint", "explain", "timeout",
                 "debug_log_modules", "source_url")
-STATS = {"stored": 0, "loaded": 0, "unusable": 0}  # counters, for tests and the bench
 
 
 class Uncacheable(Exception):
@@ -66,12 +65,6 @@ def enabled() -> bool:
 
 def folder() -> str:
     return os.path.join(os.fspath(jax.config.jax_compilation_cache_dir), "diffphong-programs")
-
-
-def clear_loaded() -> None:
-    """Forgets the programs this process has loaded (a new process, as far as the store goes)."""
-    with _LOCK:
-        _LOADED.clear()
 
 
 def _canon(x):
@@ -184,7 +177,7 @@ def _read(path: str, header: bytes):
             raise ValueError("another key")
         return jax.export.deserialize(bytearray(blob[start + length:]))
     except Exception:  # noqa: BLE001 - any unreadable file is a miss, rewritten below
-        STATS["unusable"] += 1
+        PROGRAM_STATS["unusable"] += 1
         return None
 
 
@@ -195,7 +188,7 @@ def _write(path: str, header: bytes, payload: bytes) -> None:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with atomic_write(path) as f:
             f.write(_MAGIC + struct.pack("<Q", len(header)) + header + payload)
-        STATS["stored"] += 1
+        PROGRAM_STATS["stored"] += 1
     except Exception:  # noqa: BLE001 - a read-only or full cache folder: run without storing
         pass
 
@@ -213,7 +206,7 @@ def _load_or_export(entry, impl, arrays, statics, where, treedef, extra):
     path = os.path.join(folder(), f"{entry}-{hashlib.sha256(header).hexdigest()[:32]}{_SUFFIX}")
     exported = _read(path, header)
     if exported is not None:
-        STATS["loaded"] += 1
+        PROGRAM_STATS["loaded"] += 1
         return jax.jit(exported.call)
 
     def body(array_leaves):
@@ -248,11 +241,11 @@ def run(entry: str, impl, fallback, scene, *extra):
     except (Uncacheable, TypeError):
         return fallback(scene, *extra)
     with _LOCK:
-        program = _LOADED.get(fast, False)
+        program = PROGRAMS.get(fast, False)
     if program is False:
         program = _load_or_export(entry, impl, arrays, statics, where, treedef, extra)
         with _LOCK:
-            _LOADED[fast] = program
+            PROGRAMS[fast] = program
     if program is None:
         return fallback(scene, *extra)
     return program(arrays)

@@ -34,7 +34,8 @@ TILE = 4
 #: form and sort (18,836 -> 11,868 for 20,480 faces at 256x256), for twice the candidates
 #: per tile (26 -> 54); the 256x256 hard frame 11-13% faster side by side than with 4 (16:
 #: no faster than 4). Soft mode stays at 4: there every candidate is kept in a sorted list of
-#: K, and 8 made its forward 10% slower (ad-hoc A/B scripts, BENCHMARKS.md 2026-12-16).
+#: K, and 8 made its forward 10% slower (ad-hoc A/B scripts, 2026-12-16; in the git history of
+#: BENCHMARKS.md).
 HARD_TILE = 8
 #: pixels whose candidate tests run together in one step of the selection loop (16384: the
 #: 256x256 selection pass 5-12% faster than 4096 or 32768, hard and soft, measured side by side)
@@ -219,7 +220,7 @@ def _insert(buf: tuple, key: Array) -> tuple:
     return tuple(out)
 
 
-def _select(screen, depth, ok, width, height, margin, thr2, k, soft, perspective, caps):
+def select_candidates(screen, depth, ok, width, height, margin, thr2, k, soft, perspective, caps):
     """Selection pass: piece ids (H, W, K), validity, and the capacities it needed.
 
     Pairs are grouped by tile; tiles are processed in chunks of about CHUNK_PIXELS pixels,
@@ -317,7 +318,7 @@ def rasterize_pieces(screen: Float[Array, "P 3 2"], depth: Float[Array, "P 3"],
     """
     thr2 = sigma * COVERAGE_LOGIT if soft else jnp.zeros((), screen.dtype)
     margin = jnp.sqrt(thr2) if soft else jnp.zeros((), screen.dtype)
-    ids, found, stats = _select(jax.lax.stop_gradient(screen), jax.lax.stop_gradient(depth), ok,
+    ids, found, stats = select_candidates(jax.lax.stop_gradient(screen), jax.lax.stop_gradient(depth), ok,
                                 width, height, jax.lax.stop_gradient(margin),
                                 jax.lax.stop_gradient(thr2), k, soft, perspective, caps)
     ids = jnp.where(found, ids, 0)

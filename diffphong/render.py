@@ -9,8 +9,6 @@ possible, raised as an error), so a face is never dropped silently.
 
 from __future__ import annotations
 
-from collections import Counter
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -18,21 +16,28 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import programs
+from .binning import binning_needs, counted_capacities
 from .blend import blend_hard, blend_soft
+from .caches import CAPACITIES, RESERVED, TRACE_COUNTS
 from .camera import view_to_screen, world_to_view
 from .clip import clip_faces, unclipped_faces
-from .raster import (COVERAGE_LOGIT, MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
+from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
                      default_capacities, rasterize_pieces, tile_for, triangle_area2)
 from .scene import Scene
 from .shading import Geometry, scene_geometry, shade
 
-#: how many times each jitted entry point was traced (a trace is a compilation); for tests
-TRACE_COUNTS: Counter = Counter()
-_CAPACITY_CACHE: dict = {}
-_RESERVED: dict = {}  # capacities that reserve_capacities set, per structure
+__all__ = ["canonicalize", "capacity_key", "grow_until_fits", "rasterize", "rasterize_geometry",
+           "render", "render_with_capacities", "reserve_capacities", "shade_and_blend",
+           "shade_fragments"]
 
 
-def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple[Fragments, RasterStats]:
+def rasterize_geometry(scene: Scene, geometry: Geometry,
+                       caps: Capacities) -> tuple[Fragments, RasterStats]:
+    """Steps 2-6 as a traceable function: the `Fragments` of `geometry` (world frame,
+    `shading.scene_geometry`) seen by `scene`'s camera with the static capacities `caps`,
+    and what the binning stage needed (`RasterStats`: compare with `caps` for an overflow).
+    For callers that compose their own jitted or vmapped programs; `rasterize` is the
+    checked, cached entry point."""
     cam = scene.camera
     view = world_to_view(cam, geometry.vertices)[geometry.faces]  # (F, 3, 3)
     if caps.clip:
@@ -53,7 +58,10 @@ def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple
     return fragments, stats._replace(crossing=crossing)
 
 
-def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
+def shade_and_blend(scene: Scene, geometry: Geometry,
+                    fragments: Fragments) -> Float[Array, "H W 3"]:
+    """Steps 7-8 as a traceable function: `fragments` shaded with `scene`'s materials and
+    lights and blended (hard or soft, by `scene.raster.mode`) into an (H, W, 3) image."""
     colours = shade(scene, geometry, fragments)
     if scene.raster.mode == "soft":
         return blend_soft(fragments, colours, scene.background, scene.raster.sigma,
@@ -61,31 +69,34 @@ def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float
     return blend_hard(fragments, colours, scene.background)
 
 
-def _render_impl(scene: Scene, caps: Capacities):
+def render_with_capacities(scene: Scene, caps: Capacities):
+    """The whole render as a traceable function with static capacities `caps`: the image and
+    what the binning stage needed (`RasterStats`). `render` is its checked, cached entry
+    point; this is for programs of one's own (the bench's compile profile)."""
     TRACE_COUNTS["render"] += 1
     geometry = scene_geometry(scene)
-    fragments, stats = _rasterize_impl(scene, geometry, caps)
-    return _shade_impl(scene, geometry, fragments), stats
+    fragments, stats = rasterize_geometry(scene, geometry, caps)
+    return shade_and_blend(scene, geometry, fragments), stats
 
 
-_render_jit = eqx.filter_jit(_render_impl)
+_render_jit = eqx.filter_jit(render_with_capacities)
 
 
 def _render_program(scene: Scene, caps: Capacities):
     # with a persistent cache folder, a program stored by an earlier process (programs.py)
-    return programs.run("render", _render_impl, _render_jit, scene, caps)
+    return programs.run("render", render_with_capacities, _render_jit, scene, caps)
 
 
 @eqx.filter_jit
 def _rasterize_jit(scene: Scene, caps: Capacities):
     TRACE_COUNTS["rasterize"] += 1
-    return _rasterize_impl(scene, scene_geometry(scene), caps)
+    return rasterize_geometry(scene, scene_geometry(scene), caps)
 
 
 @eqx.filter_jit
 def _shade_jit(scene: Scene, fragments: Fragments):
     TRACE_COUNTS["shade"] += 1
-    return _shade_impl(scene, scene_geometry(scene), fragments)
+    return shade_and_blend(scene, scene_geometry(scene), fragments)
 
 
 def _canonical_leaf(x):
@@ -110,16 +121,33 @@ def _is_traced(scene: Scene) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(scene))
 
 
-def _capacity_key(scene: Scene):
+def capacity_key(scene: Scene):
+    """The key of `caches.CAPACITIES` for a (canonical) scene: its pytree structure."""
     return jax.tree_util.tree_structure(scene)
+
+
+def grow_until_fits(call, caps: Capacities, k: int, key=None):
+    """`call(caps) -> (out, stats)` with concrete stats (for a batch, the largest need of
+    each field), called with capacities grown (`raster.capacities_for`) until nothing
+    overflows; returns (out, caps). The capacities that fit are kept under `key` in
+    `caches.CAPACITIES`. The one grow loop of render, rasterize and `fitting.fit_batch`."""
+    while True:
+        out, stats = call(caps)
+        # read on the host: small integers, and no eager comparison for JAX to compile
+        stats = RasterStats(*(int(np.max(np.asarray(x))) for x in jax.device_get(stats)))
+        if not bool(stats.overflow(caps)):
+            if key is not None:
+                CAPACITIES[key] = caps
+            return out, caps
+        caps = capacities_for(stats, caps, k)
 
 
 def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     """Runs fn(scene, caps) -> (out, stats), growing capacities until nothing overflows."""
     scene = canonicalize(scene)
-    key = _capacity_key(scene)
+    key = capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
-    caps = capacities or _CAPACITY_CACHE.get(key)
+    caps = capacities or CAPACITIES.get(key)
     if caps is None and _is_traced(scene):  # nothing to count: a guess (overflow: an error)
         caps = default_capacities(3 * scene.num_faces, k, True,
                                   tile_for(scene.raster.mode == "soft"))
@@ -134,114 +162,7 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         out = jax.tree_util.tree_map(lambda x: eqx.error_if(x, flag, message)
                                      if eqx.is_inexact_array(x) else x, out)
         return out, caps
-    while True:
-        out, stats = fn(scene, caps)
-        # read on the host: two int32 scalars, and no eager comparison for JAX to compile
-        stats = jax.device_get(stats)
-        if not bool(stats.overflow(caps)):
-            _CAPACITY_CACHE[key] = caps
-            return out, caps
-        caps = capacities_for(stats, caps, k)
-
-
-def _host_views(scene: Scene):
-    """Per object, its faces' corners in view space (F, 3, 3): x, y and depth along the
-    camera's forward axis, in NumPy float64 from a concrete scene (camera.world_to_view on
-    the host, for the decisions taken before tracing)."""
-    cam = scene.camera
-    eye, target, up = (np.asarray(x, np.float64) for x in (cam.eye, cam.target, cam.up))
-    f = (target - eye) / np.linalg.norm(target - eye)
-    r = np.cross(f, up)
-    r = r / np.linalg.norm(r)
-    u = np.cross(r, f)
-    for obj in scene.objects:
-        d = np.asarray(obj.mesh.vertices, np.float64) - eye
-        yield np.stack([d @ r, d @ u, d @ f], -1)[obj.mesh.faces.array]
-
-
-def _crossing_faces(views, near: float, far: float) -> int:
-    """How many faces of the views (`_host_views`) cross the near or far plane, or come within
-    float32 rounding of the traced depths of crossing one."""
-    slack = 1e-5 * max(1.0, abs(far))
-    crossing = 0
-    for view in views:
-        d = view[..., 2]
-        lo, hi = d.min(1), d.max(1)
-        outside = (hi < near - slack) | (lo > far + slack)
-        inside = (lo >= near + slack) & (hi <= far - slack)
-        crossing += int(np.sum(~inside & ~outside))
-    return crossing
-
-
-def _crosses_near_or_far(scene: Scene) -> bool:
-    """Whether any face of the (concrete) scene crosses the near or far plane (NumPy, before
-    tracing: a scene that needs no clipping compiles without it)."""
-    return _crossing_faces(_host_views(scene), float(scene.camera.near), float(scene.camera.far)) > 0
-
-
-def counted_capacities(scene: Scene) -> Capacities:
-    """The binning capacities of a concrete scene, counted on the host (`_binning_needs`,
-    with `capacities_for`'s headroom; clipping on if a face crosses the near or far plane).
-    From the count alone, not floored by a guess: the sort and the prefix sums cost what
-    the capacity is (the 256x256 hard frame, 20,480 faces: 16,384 pairs instead of 32,768,
-    4-7% faster). The one place, with `_binning_needs`, where a mode's tile is chosen for a
-    scene."""
-    soft = scene.raster.mode == "soft"
-    k = scene.raster.faces_per_pixel if soft else 1
-    return capacities_for(_binning_needs(scene), Capacities(1, 1, tile_for(soft), clip=False), k)
-
-
-def _binning_needs(scene: Scene) -> RasterStats:
-    """What the selection pass will need, computed on the host (NumPy, float64) from a
-    concrete scene: the (tile, piece) pairs and the busiest tile's count, as
-    `raster._bin_pairs` forms them, and the faces that cross the near or far plane. Where a
-    face crosses one, the pieces are those that `clip.clip_faces` makes (run here in NumPy),
-    as the render will then clip. A first guess that is too small would cost a second
-    compilation (the overflow retry: 19 s instead of 9 for a first soft render of a clipped
-    floor, 2026-12-17), so the first call of a structure compiles once; rounding differences
-    from the traced float32 values are covered by the headroom of `capacities_for` and,
-    failing that, by the retry."""
-    cam = scene.camera
-    soft = scene.raster.mode == "soft"
-    width, height, tile = scene.width, scene.height, tile_for(soft)
-    ntx, nty = -(-width // tile), -(-height // tile)
-    margin_px = (np.sqrt(float(scene.raster.sigma) * COVERAGE_LOGIT) if soft else 0.0) * height / 2
-    aspect = width / height
-    near, far = float(cam.near), float(cam.far)
-    hist = np.zeros((nty + 1, ntx + 1), np.int64)
-    pairs = 0
-    views = list(_host_views(scene))
-    crossing = _crossing_faces(views, near, far)
-    for view in views:
-        if crossing:  # the render clips every face: its pieces (an inside face is piece 0)
-            pieces = clip_faces(view, near, far, xp=np)
-            view, inside = pieces.view, pieces.valid
-        else:
-            depth = view[..., 2]
-            inside = (depth.min(1) >= near) & (depth.max(1) <= far)
-        depth = view[..., 2]
-        if cam.projection == "perspective":
-            scale = 1.0 / (np.where(depth > 0, depth, 1.0) * np.tan(np.deg2rad(float(cam.fov_y_deg)) / 2))
-        else:
-            scale = 2.0 / float(cam.ortho_height)
-        sx, sy = view[..., 0] * scale, view[..., 1] * scale
-        area = (sx[:, 1] - sx[:, 0]) * (sy[:, 2] - sy[:, 0]) - (sy[:, 1] - sy[:, 0]) * (sx[:, 2] - sx[:, 0])
-        ok = inside & (np.abs(area) > MIN_AREA) & ((area > 0) if scene.cull_backfaces else True)
-        col = (sx / aspect + 1.0) * width / 2.0 - 0.5
-        row = (1.0 - sy) * height / 2.0 - 0.5
-        top = float(max(width, height)) + 1
-        c0 = np.maximum(np.ceil(np.clip(col.min(1) - margin_px, -1, top)), 0).astype(np.int64)
-        r0 = np.maximum(np.ceil(np.clip(row.min(1) - margin_px, -1, top)), 0).astype(np.int64)
-        c1 = np.minimum(np.floor(np.clip(col.max(1) + margin_px, -1, top)), width - 1).astype(np.int64)
-        r1 = np.minimum(np.floor(np.clip(row.max(1) + margin_px, -1, top)), height - 1).astype(np.int64)
-        drawn = ok & (c0 <= c1) & (r0 <= r1)
-        tx0, tx1, ty0, ty1 = (x[drawn] // tile for x in (c0, c1, r0, r1))
-        pairs += int(np.sum((tx1 - tx0 + 1) * (ty1 - ty0 + 1)))
-        for ty, tx, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1),
-                             (ty1 + 1, tx1 + 1, 1)):  # rectangles as a 2-D difference array
-            np.add.at(hist, (ty, tx), sign)
-    per_tile = int(np.cumsum(np.cumsum(hist, 0), 1)[:nty, :ntx].max(initial=0))
-    return RasterStats(pairs_needed=pairs, per_tile_needed=per_tile, crossing=crossing)
+    return grow_until_fits(lambda c: fn(scene, c), caps, k, key)
 
 
 def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
@@ -249,10 +170,10 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     multiplies them by `factor`, for traced renders whose geometry moves (a camera or vertex
     fit): under a transformation they cannot grow, and an overflow stops with an error.
     Returns the capacities now cached for the structure."""
-    key = _capacity_key(canonicalize(scene))
-    reserved = _RESERVED.get(key)
-    if reserved is not None and _CAPACITY_CACHE.get(key) == reserved \
-            and not bool(_binning_needs(scene).overflow(reserved)):
+    key = capacity_key(canonicalize(scene))
+    reserved = RESERVED.get(key)
+    if reserved is not None and CAPACITIES.get(key) == reserved \
+            and not bool(binning_needs(scene).overflow(reserved)):
         # grown before, and this scene fits (counted on the host): nothing to rasterize, so
         # nothing to compile (a concrete rasterization with the grown capacities would be a
         # new program; a coarse-to-fine fit calls this once per stage)
@@ -263,7 +184,7 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
     caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
                          per_tile=max(caps.per_tile, grown(caps.per_tile)))
-    _CAPACITY_CACHE[key] = _RESERVED[key] = caps
+    CAPACITIES[key] = RESERVED[key] = caps
     return caps
 
 

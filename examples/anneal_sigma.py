@@ -4,7 +4,7 @@ Soft rasterization blurs silhouettes over about sqrt(sigma) screen units, so a l
 gives the camera gradients from far away and a small one gives a sharp, accurate answer.
 sigma is an array leaf of the Scene (raster.sigma), not static configuration: each stage of
 the schedule below changes its value and re-runs the same compiled fit. The renderer's trace
-counter (diffphong.render.TRACE_COUNTS) and the fitter's compile time show it.
+counter (diffphong.caches.TRACE_COUNTS) and the fitter's compile time show it.
 
     python examples/anneal_sigma.py [--quick] [--out DIR]
 """
@@ -29,7 +29,7 @@ def main(argv=None) -> dict:
     import jax.numpy as jnp
 
     import diffphong
-    from diffphong.render import TRACE_COUNTS
+    from diffphong.caches import TRACE_COUNTS
     import fitting
     from data_synth import blob, write_scene
 

@@ -19,10 +19,9 @@ import jax
 import numpy as np
 import optax
 
-from diffphong.errors import DiffphongError
-from diffphong.scene import Scene
+from diffphong import DiffphongError, Scene
 
-from .fitter import _compiled, check_inputs, compile_seconds_since
+from .fitter import _compiled, check_inputs, compile_seconds_since, listen_for_compiles
 from .objective import Problem, build_problem, cost
 from .params import Layout, apply, make_layout, to_theta
 
@@ -72,6 +71,7 @@ def fit_adam(scene: Scene, target, free, *, learning_rate: float = 1e-2, steps: 
     if not (isinstance(learning_rate, (int, float)) and np.isfinite(learning_rate)
             and learning_rate > 0):
         raise DiffphongError(f"learning_rate: {learning_rate!r} must be a positive number")
+    listen_for_compiles()
     start, t0 = clock(), time.time()
     scenes, targets, sqrt_w = check_inputs(scene, targets=target, masks=masks, weights=weights,
                                            solver="lm", max_steps=steps, multistart=0)

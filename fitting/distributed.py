@@ -21,8 +21,7 @@ from typing import Callable, Sequence
 import jax
 import numpy as np
 
-from diffphong.errors import DiffphongError
-from diffphong.scene import scene_to_dict
+from diffphong import DiffphongError, scene_to_dict
 
 from .batch import (Shapes, _config, chunk_size, finish, padded_to, prepare_problems,
                     problem_mesh, solve_prepared)

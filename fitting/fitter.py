@@ -10,8 +10,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from diffphong.errors import DiffphongError
-from diffphong.scene import Scene
+from diffphong import DiffphongError, Scene, caches
 
 from .objective import Problem, build_problem, cost
 from .params import apply, constrained, grouped, make_layout, to_theta
@@ -20,25 +19,28 @@ from .solve import SOLVERS, SolverConfig, multistart_thetas, progress_sink, resu
     solve_problem, solve_starts
 from .uncertainty import TOLERANCE, analyse, residuals_and_jacobian
 
-_COMPILED: dict = {}
 _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                    "/jax/core/compile/jaxpr_to_mlir_module_duration",
                    "/jax/core/compile/backend_compile_duration")
-_SPANS: list = []
 
 
 def _record_span(event, start, end, **kwargs):
     if event in _COMPILE_EVENTS:
-        _SPANS.append((start, end))
+        caches.COMPILE_SPANS.append((start, end))
 
 
-jax.monitoring.register_event_time_span_listener(_record_span)
+def listen_for_compiles() -> None:
+    """Starts recording JAX's compile spans (`caches.COMPILE_SPANS`), once per process: a
+    fit calls it before it starts, so that importing the fitter changes nothing."""
+    if not caches.COMPILE_LISTENING:
+        jax.monitoring.register_event_time_span_listener(_record_span)
+        caches.COMPILE_LISTENING.append(True)
 
 
 def compile_seconds_since(t0: float) -> float:
     """Seconds (wall clock, overlaps merged) that JAX spent tracing, lowering and compiling
     since time.time() was t0: every compilation of the fit, the rasterizer's included."""
-    spans = sorted((max(a, t0), b) for a, b in _SPANS if b > t0)
+    spans = sorted((max(a, t0), b) for a, b in caches.COMPILE_SPANS if b > t0)
     total, cur_a, cur_b = 0.0, None, None
     for a, b in spans:
         if cur_b is None or a > cur_b:
@@ -114,11 +116,11 @@ def check_inputs(scenes, targets, masks, weights, solver, max_steps, multistart)
 def _compiled(fn, *args):
     """AOT-compiled `fn(*args)`, cached by the arguments' structure; returns (callable, seconds)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    key = (fn, treedef, tuple((np.shape(x), str(x.dtype)) if eqx.is_array(x) else x
-                              for x in leaves))
-    if key not in _COMPILED:
-        _COMPILED[key] = eqx.filter_jit(fn).lower(*args).compile()
-    return _COMPILED[key]
+    key = ("fit", fn, treedef, tuple((np.shape(x), str(x.dtype)) if eqx.is_array(x) else x
+                                     for x in leaves))
+    if key not in caches.COMPILED:
+        caches.COMPILED[key] = eqx.filter_jit(fn).lower(*args).compile()
+    return caches.COMPILED[key]
 
 
 def _report_arrays(problem: Problem, theta, theta0):
@@ -162,6 +164,7 @@ def fit(scenes: Scene | Sequence[Scene], targets, free, *, solver: str = "lm", m
     Raises DiffphongError for bad input (before any work); a fit that fails numerically
     returns with `success` False and `result` saying why (values are never NaN).
     """
+    listen_for_compiles()
     start, t0 = time.perf_counter(), time.time()
     scenes, targets, sqrt_w = check_inputs(scenes, targets, masks, weights, solver, max_steps,
                                            multistart)

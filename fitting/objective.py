@@ -5,7 +5,7 @@ rasterizes each view (geometry and camera fixed), and for hard-mode per-pixel Ph
 it goes one step further and keeps, for every pixel that is drawn and has weight, the
 interpolated world-space point, unit normal, view direction and object index. A residual
 evaluation is then the Phong model at those points and nothing else. Other shading modes and
-soft mode keep the Fragments and re-run shading and blending (`_shade_impl`); with the camera
+soft mode keep the Fragments and re-run shading and blending (`shade_and_blend`); with the camera
 free (soft mode) every evaluation rasterizes again.
 
 `residuals(theta, problem)` is pure and traceable: jit, jvp, vmap (over problems of one
@@ -22,13 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from diffphong.camera import view_direction
-from diffphong.errors import DiffphongError
-from diffphong.raster import Fragments
-from diffphong.render import _shade_impl, rasterize, reserve_capacities
-from diffphong.scene import Scene
-from diffphong.numerics import safe_normalize
-from diffphong.shading import Geometry, phong, scene_geometry
+from diffphong import (
+    DiffphongError, Fragments, Geometry, phong, rasterize, reserve_capacities, safe_normalize,
+    Scene, scene_geometry, shade_and_blend, view_direction)
 
 from .params import LINEAR_FIELDS, Layout, Unit, accessor, apply
 
@@ -74,9 +70,9 @@ def _view_residual(scene: Scene, view: View) -> Float[Array, " N"]:
         colour = phong(scene, view.points, view.normals, view.view_dirs, view.object_index)
         return jnp.ravel((colour - view.target) * view.sqrt_weight)
     if view.kind == "image":
-        image = _shade_impl(scene, view.geometry, view.fragments)
+        image = shade_and_blend(scene, view.geometry, view.fragments)
     else:
-        image = _shade_impl(scene, scene_geometry(scene), rasterize(scene))
+        image = shade_and_blend(scene, scene_geometry(scene), rasterize(scene))
     return jnp.ravel((image - view.target) * view.sqrt_weight)
 
 
@@ -171,7 +167,7 @@ _geometry = eqx.filter_jit(scene_geometry)
 
 
 @eqx.filter_jit
-def _pixel_arrays(scene: Scene, fragments: Fragments):
+def pixel_arrays(scene: Scene, fragments: Fragments):
     """Per pixel of the image (first fragment): world point, unit normal, view direction and
     object index: one compiled call per scene structure, instead of ~20 eager operations
     (each compiled on first use, and dispatched one by one, for every problem)."""
@@ -184,19 +180,45 @@ def _pixel_arrays(scene: Scene, fragments: Fragments):
     return points, normals, view_direction(scene.camera, points), geometry.face_object[face]
 
 
+def _gather(take, real, x, fill=0):
+    """Rows `take` (N, n) of each problem's pixels of x (N, H, W, ...); `fill` where not `real`."""
+    x = x.reshape((x.shape[0], -1) + x.shape[3:])
+    extra = (1,) * (x.ndim - 2)
+    got = np.take_along_axis(x, take.reshape(take.shape + extra), axis=1)
+    return np.where(real.reshape(real.shape + extra), got, fill)
+
+
+def pixel_views(arrays, target, sqrt_w, background, pixels: int | None = None):
+    """The "pixels" views of N problems (host arrays, leading axis N): `arrays` are
+    `pixel_arrays`' outputs after the first fragment's validity (valid, points, normals,
+    view_dirs, object index; each (N, H, W, ...)), `target` and `sqrt_w` (N, H, W, 3),
+    `background` (N, 3). Each problem's drawn pixels with weight, in row-major order, then
+    `pixels` - count rows of zero weight (default: the largest count). Returns the stacked
+    View and the counts."""
+    valid, points, normals, view_dirs, obj = (np.asarray(a) for a in arrays)
+    n, dtype = valid.shape[0], points.dtype
+    keep = (valid & np.any(sqrt_w > 0, axis=-1)).reshape(n, -1)
+    count = keep.sum(axis=1)
+    pixels = int(count.max(initial=0)) if pixels is None else pixels
+    # each problem's drawn pixels in row-major order (as np.nonzero), then the others
+    take = np.argsort(~keep, axis=1, kind="stable")[:, :pixels]
+    real = np.arange(pixels)[None, :] < count[:, None]
+    bg = (np.asarray(background)[:, None, None, :] - target) * sqrt_w
+    bg = np.sum(np.where(~valid[..., None], bg, 0.0) ** 2, axis=(1, 2, 3))
+    view = View(target=_gather(take, real, target).astype(dtype),
+                sqrt_weight=_gather(take, real, sqrt_w).astype(dtype),
+                background=bg.astype(dtype), points=_gather(take, real, points),
+                normals=_gather(take, real, normals), view_dirs=_gather(take, real, view_dirs),
+                object_index=_gather(take, real, obj), kind="pixels")
+    return view, count
+
+
 def _pixel_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
     """Per-pixel points, normals and view directions of the drawn pixels with weight."""
-    points, normals, view_dirs, obj = jax.device_get(_pixel_arrays(scene, fragments))
-    valid = np.asarray(fragments.valid[..., 0])
-    keep = valid & np.any(np.asarray(sqrt_w) > 0, axis=-1)
-    rows, cols = np.nonzero(keep)
-    dtype = points.dtype
-    bg = (np.asarray(scene.background)[None, None, :] - np.asarray(target)) * np.asarray(sqrt_w)
-    background = np.asarray(np.sum(np.where(~valid[..., None], bg, 0.0) ** 2), dtype)
-    return View(target=np.asarray(target[rows, cols], dtype),
-                sqrt_weight=np.asarray(sqrt_w[rows, cols], dtype),
-                background=background, points=points[rows, cols], normals=normals[rows, cols],
-                view_dirs=view_dirs[rows, cols], object_index=obj[rows, cols], kind="pixels")
+    arrays = jax.device_get((fragments.valid[..., 0],) + pixel_arrays(scene, fragments))
+    view, _ = pixel_views([a[None] for a in arrays], np.asarray(target)[None],
+                          np.asarray(sqrt_w)[None], np.asarray(scene.background)[None])
+    return jax.tree_util.tree_map(lambda x: x[0], view)
 
 
 def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,

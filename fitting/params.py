@@ -22,8 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffphong.errors import DiffphongError
-from diffphong.scene import Scene
+from diffphong import DiffphongError, Scene, caches
 
 MATERIAL_NAMES = ("ambient", "diffuse", "specular", "shininess")
 LIGHT_NAMES = {"light_position": "position", "light_intensity": "intensity"}
@@ -227,6 +226,52 @@ def apply(layout: Layout, theta, scene: Scene) -> Scene:
         values.append(v if traced else jnp.asarray(v))
     accessors = [accessor(u) for u in layout.units]
     return eqx.tree_at(lambda s: [a(s) for a in accessors], scene, values)
+
+
+class _Marker:
+    """A placeholder leaf (finds where a layout's units sit in a scene's flat leaves)."""
+    def __init__(self, index: int):
+        self.index = index
+
+
+def applier(layout: Layout, scene: Scene):
+    """`apply` for many concrete scenes of `scene`'s structure at once (`fitting.fit_batch`'s
+    results), as a leaf substitution: the positions of the units among the flat leaves are
+    found once per (layout, structure) and kept in `caches.LEAF_SLOTS`, and each unit's
+    values cross to the device in one transfer for the whole batch. A scene of another
+    structure or dtype falls back to `apply`."""
+    treedef = jax.tree_util.tree_structure(scene)
+    key = (layout, treedef)
+    if key not in caches.LEAF_SLOTS:
+        marked = eqx.tree_at(lambda s: [accessor(u)(s) for u in layout.units], scene,
+                             [_Marker(k) for k in range(len(layout.units))])
+        leaves = jax.tree_util.tree_leaves(marked, is_leaf=lambda x: isinstance(x, _Marker))
+        caches.LEAF_SLOTS[key] = [(j, leaf.index) for j, leaf in enumerate(leaves) if isinstance(leaf, _Marker)]
+    slots = caches.LEAF_SLOTS[key]
+
+    def put(thetas: np.ndarray, xs: np.ndarray, scenes: Sequence[Scene]) -> list[Scene]:
+        """The scenes with their free leaves set from the rows of thetas (xs: their
+        constrained values)."""
+        flat = [jax.tree_util.tree_flatten(s) for s in scenes]
+        same = [own == treedef for _, own in flat]
+        # one transfer per unit for the whole batch, split into rows by one operation
+        columns = {}
+        for j, k in slots:
+            u = layout.units[k]
+            dtype = np.asarray(flat[0][0][j]).dtype
+            block = xs[:, u.offset:u.offset + u.size].reshape((len(scenes),) + u.shape)
+            columns[j] = list(jax.device_put(block.astype(dtype)))
+        out = []
+        for i, (theta, s, (leaves, _)) in enumerate(zip(thetas, scenes, flat)):
+            if not same[i] or any(np.asarray(leaves[j]).dtype != columns[j][i].dtype
+                                  for j, _ in slots):
+                out.append(apply(layout, theta, s))
+                continue
+            for j, _ in slots:
+                leaves[j] = columns[j][i]
+            out.append(jax.tree_util.tree_unflatten(treedef, leaves))
+        return out
+    return put
 
 
 def grouped(layout: Layout, flat) -> dict[str, object]:

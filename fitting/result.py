@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from diffphong.scene import Scene
+from diffphong import Scene
 
 from .uncertainty import UNIDENTIFIABLE
 

@@ -28,7 +28,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # read when jaxlib loads, ju
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from diffphong.cli import enable_compile_cache  # noqa: E402
+from diffphong import enable_compile_cache  # noqa: E402
 
 enable_compile_cache()
 

@@ -137,7 +137,7 @@ def test_sigterm_dropped_in_a_finalizer_still_stops_the_run(tmp_path):
     import gc
     import signal
 
-    from diffphong.cli import _install_signal_and_warning_handlers
+    from diffphong_apps.cli import _install_signal_and_warning_handlers
 
     class Signals:
         def __del__(self):

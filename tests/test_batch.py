@@ -23,6 +23,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 import scenes as ts  # noqa: E402
 
+from diffphong import caches  # noqa: E402
 from diffphong.errors import DiffphongError  # noqa: E402
 
 SCRIPT = textwrap.dedent("""
@@ -178,7 +179,7 @@ def test_chunk_size_rounds_up_to_the_devices():
 
 
 def _run_cli(args):
-    from diffphong.cli import main
+    from diffphong_apps.cli import main
 
     return main(["--no-compile-cache", "fit-batch", *args])
 
@@ -261,34 +262,31 @@ def test_batched_preparation_equals_building_each_problem(tmp_path, monkeypatch)
     """The vmapped rasterize + NumPy gathering gives the stacked arrays that building each
     problem alone (`objective.build_problem`, the fitter's own path) and padding gives, with
     capacities grown for the problem that needs more (none of its faces dropped)."""
-    import importlib
-
     import jax
 
+    import fitting
     from diffphong.render import rasterize
-    from fitting import batch
+    from fitting import batch, batch_padding
     from fitting.objective import build_problem
     from fitting.params import make_layout
 
     free = "diffuse,specular,shininess"
     starts, targets, masks = _mixed_problems(tmp_path)
-    render_module = importlib.import_module("diffphong.render")
-    monkeypatch.setattr(batch, "_CAPACITIES", {})
-    monkeypatch.setattr(render_module, "_CAPACITY_CACHE", {})
+    caches.CAPACITIES.clear()
     rasterize(starts[2])  # seeds the capacities of the dense group with problem 2's needs
-    seeded = dict(render_module._CAPACITY_CACHE)
+    seeded = dict(caches.CAPACITIES)
     prepared = batch.prepare_problems(starts, targets, free, masks=masks)
     key = next(iter(seeded))
-    assert batch._CAPACITIES[key].per_tile > seeded[key].per_tile  # grown for problem 3
+    assert caches.CAPACITIES[key].per_tile > seeded[key].per_tile  # grown for problem 3
 
     layout = make_layout(free, [starts[0]])
     alone = []
     for s, t, m in zip(starts, targets, masks):
         sqrt_w = np.sqrt(np.repeat(m[..., None], 3, axis=-1))
         alone.append(build_problem([s], [t], layout, [sqrt_w]))
-    assert prepared.shapes == batch.Shapes(20, 24, max(int(p.views[0].target.shape[0])
+    assert prepared.shapes == batch_padding.Shapes(20, 24, max(int(p.views[0].target.shape[0])
                                                        for p in alone), 0, 0)
-    expected = batch._stack([batch._padded(p, prepared.shapes) for p in alone])
+    expected = batch_padding.stack([batch_padding.padded(p, prepared.shapes) for p in alone])
     got, want = jax.tree_util.tree_leaves(prepared.problems), jax.tree_util.tree_leaves(expected)
     assert jax.tree_util.tree_structure(prepared.problems) == jax.tree_util.tree_structure(expected)
     for a, b in zip(got, want):
@@ -297,7 +295,7 @@ def test_batched_preparation_equals_building_each_problem(tmp_path, monkeypatch)
         np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
     assert prepared.counts == [int(np.count_nonzero(np.sqrt(m))) * 3 for m in masks]
     assert [r.stop for r in prepared.rows] == [p.num_residuals for p in alone]
-    np.testing.assert_array_equal(prepared.theta0[0], np.asarray(batch.to_theta(layout, starts[0])))
+    np.testing.assert_array_equal(prepared.theta0[0], np.asarray(fitting.to_theta(layout, starts[0])))
 
 
 @pytest.mark.slow  # float64 compiles of the model and its Jacobian: ~30 s
@@ -307,7 +305,7 @@ def test_batched_report_equals_analyse_per_problem(tmp_path, x64):
     import jax
     import jax.numpy as jnp
 
-    from fitting import batch
+    from fitting import batch, batch_report
     from fitting.objective import build_problem
     from fitting.params import make_layout
     from fitting.uncertainty import (
@@ -327,7 +325,7 @@ def test_batched_report_equals_analyse_per_problem(tmp_path, x64):
     r, jac = jax.vmap(both)(stacked, jnp.asarray(thetas))
     view = prepared.problems.views[0]
     models = np.asarray(view.target * view.sqrt_weight).reshape(len(starts), -1)
-    centres = np.stack([batch._centres(s) for s in starts])
+    centres = np.stack([batch_report.centres(s) for s in starts])
     cameras = np.stack([np.asarray(s.camera.target) for s in starts])
     infos = analyse_batch(layout, thetas, r, jac, models, [x.stop for x in prepared.rows],
                           length_scales(layout, thetas, centres, cameras), rows=prepared.rows)

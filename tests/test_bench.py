@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from diffphong.bench import common
-from diffphong.bench.common import Table, fmt, round_ratios, time_call, time_interleaved
-from diffphong.bench.speed_error import pareto
+from diffphong_apps.bench import common
+from diffphong_apps.bench.common import Table, fmt, round_ratios, time_call, time_interleaved
+from diffphong_apps.bench.speed_error import pareto
 
 
 def test_time_call_reports_the_measured_intervals(monkeypatch):
@@ -101,10 +101,11 @@ def test_pareto_front_by_hand():
     assert sorted(pareto(points)) == [0, 1, 3, 4]
 
 
+@pytest.mark.slow  # ~50 s cold; in .ci/run's slow step
 def test_bench_quick_model_family_writes_consistent_tables(tmp_path):
     """The cheapest family end to end through the command line: stdout, bench.md and the
     CSV show the same cells, one row per case."""
-    from diffphong.cli import main
+    from diffphong_apps.cli import main
 
     out = tmp_path / "bench"
     assert main(["--no-compile-cache", "bench", "--quick", "--only", "model",
@@ -119,7 +120,7 @@ def test_bench_quick_model_family_writes_consistent_tables(tmp_path):
 
 
 def test_bench_rejects_unknown_family(tmp_path, capsys):
-    from diffphong.cli import main
+    from diffphong_apps.cli import main
 
     assert main(["bench", "--only", "nonsense", "--out", str(tmp_path)]) == 2
     assert "nonsense" in capsys.readouterr().err
@@ -131,7 +132,7 @@ def test_bench_quick_families_without_a_test_of_their_own(tmp_path):
     command line. The other families have their own tests: model above, ops in
     test_bench_ops.py, fitting in test_bench_fitting.py, mitsuba_fit in
     test_bench_mitsuba_fit.py (mitsuba is skipped there without Mitsuba installed)."""
-    from diffphong.cli import main
+    from diffphong_apps.cli import main
 
     out = tmp_path / "bench"
     assert main(["--no-compile-cache", "bench", "--quick", "--only",

@@ -6,10 +6,10 @@ import itertools
 import numpy as np
 import pytest
 
-from diffphong.bench import common
-from diffphong.bench import fitting_family as ff
+from diffphong_apps.bench import common
+from diffphong_apps.bench import fitting_family as ff
 
-# fitting.bench._scene, typed out by hand: the truth the benchmark's errors are against
+# diffphong_apps.bench.fit_problems._scene, typed out by hand: the truth the benchmark's errors are against
 TRUTH = {"diffuse": [0.7, 0.5, 0.3], "specular": [0.4, 0.35, 0.3], "shininess": [20.0],
          "attenuation_k": [1.0], "light_position": [2.0, 2.0, 3.0]}
 
@@ -29,7 +29,7 @@ def _max_relative_error(scene, truth) -> float:
 
 
 def _start_scene():
-    from fitting.bench import benchmark_problem
+    from diffphong_apps.bench.fit_problems import benchmark_problem
     return benchmark_problem(32)[2]
 
 
@@ -50,6 +50,7 @@ def _row(table, solver_prefix):
     return dict(zip(table.columns, table.rows[i])), table.curves[i]
 
 
+@pytest.mark.slow  # the module's measured fits: ~20 s; in .ci/run's slow step
 def test_times_in_the_table_come_from_the_clock(measured):
     table = measured[0]
     for prefix in ("lm", "adam"):
@@ -72,6 +73,7 @@ def test_times_in_the_table_come_from_the_clock(measured):
     assert target["renders, fastest fit / fastest render"] == row["to 1e-4 (s)"]  # one warm fit
 
 
+@pytest.mark.slow  # the module's measured fits; in .ci/run's slow step
 def test_lm_reaches_1e4_on_the_noise_free_case(measured):
     row, curve = _row(measured[0], "lm")
     truth = curve["truth"]
@@ -83,6 +85,7 @@ def test_lm_reaches_1e4_on_the_noise_free_case(measured):
     assert isinstance(row["to 1e-4 (s)"], float)
 
 
+@pytest.mark.slow  # the module's measured fits; in .ci/run's slow step
 def test_curves_end_at_the_returned_fit(measured):
     table = measured[0]
     for prefix in ("lm", "adam"):
@@ -92,6 +95,7 @@ def test_curves_end_at_the_returned_fit(measured):
         assert row["final max rel. error"] == curve["errors"][-1]
 
 
+@pytest.mark.slow  # the module's measured fits; in .ci/run's slow step
 def test_adam_descends_on_the_fitters_objective(measured):
     _, curve = _row(measured[0], "adam")
     losses = np.asarray(curve["losses"])
@@ -105,7 +109,7 @@ def test_adam_loss_is_the_sum_of_squares_of_the_rendered_image():
     fitter's cached fragments."""
     import diffphong
     from fitting.adam import fit_adam
-    from fitting.bench import FREE, benchmark_problem
+    from diffphong_apps.bench.fit_problems import FREE, benchmark_problem
 
     _, target, start, _, _ = benchmark_problem(32)
     expected = float(np.sum((np.asarray(diffphong.render(start), np.float64)

@@ -4,8 +4,8 @@ recovered values are within the reported error of the truth, Mitsuba's Adam loss
 import numpy as np
 import pytest
 
-from diffphong.bench import common
-from diffphong.bench.common import fmt
+from diffphong_apps.bench import common
+from diffphong_apps.bench.common import fmt
 
 #: the truth, written out here (not taken from the module): reflectance RGB, light position
 TRUTH = np.array([0.7, 0.5, 0.3, 2.0, 2.0, 3.0])
@@ -20,7 +20,7 @@ def _error(x):
 @pytest.fixture(scope="module")
 def quick():
     """run(True) once, every common.clock call advancing a fake clock by TICK."""
-    from diffphong.bench import mitsuba_fit
+    from diffphong_apps.bench import mitsuba_fit
 
     ticks = iter(np.arange(0.0, 1e6, TICK))
     with pytest.MonkeyPatch.context() as mp:
@@ -31,7 +31,7 @@ def quick():
 
 def _need_mitsuba():
     pytest.importorskip("mitsuba")
-    from diffphong.bench.mitsuba_side import import_mitsuba
+    from diffphong_apps.bench.mitsuba_side import import_mitsuba
     try:
         import_mitsuba()
     except RuntimeError as exc:
@@ -43,7 +43,7 @@ def _row(table, prefix):
 
 
 def test_time_to_threshold_by_hand():
-    from diffphong.bench.mitsuba_fit import time_to
+    from diffphong_apps.bench.mitsuba_fit import time_to
     seconds, errors = [0.5, 1.0, 1.5, 2.0], [0.3, 0.05, 0.2, 0.001]
     assert time_to(seconds, errors, 0.1) == (1.0, 2)
     assert time_to(seconds, errors, 0.01) == (2.0, 4)
@@ -51,6 +51,7 @@ def test_time_to_threshold_by_hand():
     assert time_to(seconds, errors, 0.3) == (0.5, 1)
 
 
+@pytest.mark.slow  # the module's quick run: ~25 s; in .ci/run's slow step
 def test_quick_tables_show_the_measured_times(quick, tmp_path):
     _need_mitsuba()
     module, tables = quick
@@ -88,6 +89,7 @@ def test_quick_tables_show_the_measured_times(quick, tmp_path):
     assert len(paths) == 1 and (tmp_path / "mitsuba_fit.png").stat().st_size > 1000
 
 
+@pytest.mark.slow  # the module's quick run; in .ci/run's slow step
 def test_our_fit_is_within_its_reported_error(quick):
     _, tables = quick
     table = tables[0]
@@ -99,6 +101,7 @@ def test_our_fit_is_within_its_reported_error(quick):
     assert isinstance(_row(table, "ours")["s to 0.0001"], float)
 
 
+@pytest.mark.slow  # the module's quick run; in .ci/run's slow step
 def test_mitsuba_adam_loss_decreases(quick):
     _need_mitsuba()
     _, tables = quick

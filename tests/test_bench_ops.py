@@ -1,6 +1,8 @@
 """The operation-level profile of a soft forward+backward (diffphong/bench/ops.py)."""
 
-from diffphong.bench import ops
+import pytest
+
+from diffphong_apps.bench import ops
 
 
 def test_op_names_are_read_from_hlo_metadata():
@@ -17,6 +19,7 @@ def test_op_names_are_read_from_hlo_metadata():
     assert ops._phase("") == "other"
 
 
+@pytest.mark.slow  # a profiled soft forward+backward: ~40 s cold; in .ci/run's slow step
 def test_quick_profile_adds_up():
     summary, table, hard_summary, hard_table = ops.run(quick=True)
     phases = dict(zip(summary.column("phase"), summary.column("ms per frame")))

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import diffphong
+from diffphong import binning, caches
 from diffphong.raster import Capacities, tile_for
 
 from scenes import (grid_plane, icosphere, material, orthographic_camera, perspective_camera,
@@ -34,11 +35,20 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# the default run counts a hard, a soft and a close-up scene; the rest runs in the slow step
+SLOW_CASES = {"soft wide", "no culling", "orthographic", "wide", "far cut, soft",
+              "both, orthographic"}
+
+
+def _cases(cases):
+    return [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES else c for c in cases]
+
+
+@pytest.mark.parametrize("case", _cases(CASES))
 def test_host_estimate_equals_what_the_selection_pass_needs(tmp_path, case):
     scene = render_module.canonicalize(_scene(tmp_path, **CASES[case]))
-    assert not render_module._crosses_near_or_far(scene)
-    host = render_module._binning_needs(scene)
+    assert not binning.crosses_near_or_far(scene)
+    host = binning.binning_needs(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
     roomy = Capacities(pairs=1 << 18, per_tile=1024, tile=tile_for(scene.raster.mode == "soft"),
                        clip=False)
@@ -65,7 +75,7 @@ def test_one_triangle_by_hand(tmp_path, mode, tile, pairs):
         {"tri.obj": (vertices, faces)})
     scene = render_module.canonicalize(diffphong.load_scene(path))
     assert tile_for(mode == "soft") == tile
-    host = render_module._binning_needs(scene)
+    host = binning.binning_needs(scene)
     assert (host.pairs_needed, host.per_tile_needed) == (pairs, 1)
     _, stats = render_module._render_jit(scene, Capacities(pairs=64, per_tile=8, tile=tile,
                                                            clip=False))
@@ -83,11 +93,11 @@ CLIPPED = {
 }
 
 
-@pytest.mark.parametrize("case", list(CLIPPED))
+@pytest.mark.parametrize("case", _cases(CLIPPED))
 def test_host_estimate_of_a_clipped_scene_equals_what_the_selection_pass_needs(tmp_path, case):
     scene = render_module.canonicalize(_scene(tmp_path, **CLIPPED[case]))
-    assert render_module._crosses_near_or_far(scene)
-    host = render_module._binning_needs(scene)
+    assert binning.crosses_near_or_far(scene)
+    host = binning.binning_needs(scene)
     assert host.crossing > 0
     roomy = Capacities(pairs=1 << 18, per_tile=1024, tile=tile_for(scene.raster.mode == "soft"),
                        clip=True)
@@ -95,7 +105,7 @@ def test_host_estimate_of_a_clipped_scene_equals_what_the_selection_pass_needs(t
     assert int(stats.pairs_needed) == host.pairs_needed
     assert int(stats.per_tile_needed) == host.per_tile_needed
     # and the count is of the clipped pieces: the unclipped faces would need other numbers
-    caps = render_module.counted_capacities(scene)
+    caps = binning.counted_capacities(scene)
     assert caps.clip and caps.pairs >= host.pairs_needed and caps.per_tile >= host.per_tile_needed
 
 
@@ -104,40 +114,42 @@ def test_first_render_of_a_clipped_structure_compiles_once(tmp_path):
     plane compiled with a guess, overflowed it, and compiled again."""
     scene = _scene(tmp_path, camera=perspective_camera(near=3.0),
                    raster={"mode": "soft", "sigma": 3e-3, "faces_per_pixel": 8})
-    render_module._CAPACITY_CACHE.clear()
-    before = render_module.TRACE_COUNTS["render"]
+    caches.CAPACITIES.clear()
+    before = caches.TRACE_COUNTS["render"]
     diffphong.render(scene)
-    assert render_module.TRACE_COUNTS["render"] == before + 1
+    assert caches.TRACE_COUNTS["render"] == before + 1
 
 
 def test_first_render_of_a_soft_structure_compiles_once(tmp_path):
     # 5e-3 widens every face's box far beyond the default guess of pairs per tile
     scene = _scene(tmp_path, raster={"mode": "soft", "sigma": 5e-3, "faces_per_pixel": 8})
-    render_module._CAPACITY_CACHE.clear()
-    before = render_module.TRACE_COUNTS["render"]
+    caches.CAPACITIES.clear()
+    before = caches.TRACE_COUNTS["render"]
     diffphong.render(scene)
-    assert render_module.TRACE_COUNTS["render"] == before + 1
+    assert caches.TRACE_COUNTS["render"] == before + 1
 
 
 def _pow2(n):
     return 1 << (int(n) - 1).bit_length()
 
 
+@pytest.mark.slow  # ~8 s cold; in .ci/run's slow step
 def test_first_capacities_follow_the_count_not_the_face_count(tmp_path):
     """The pair capacity of an unclipped scene is the host count with 25% headroom, rounded
     up to a power of two: not floored by the face count (the sort and the prefix sums cost
     what the capacity is). Here 1,400 faces, most of them off screen or culled, need far
     fewer pairs than the 4,096 the face-count guess would give."""
     scene = render_module.canonicalize(_scene(tmp_path, **CASES["close"]))
-    render_module._CAPACITY_CACHE.clear()
-    needs = render_module._binning_needs(scene)
+    caches.CAPACITIES.clear()
+    needs = binning.binning_needs(scene)
     diffphong.render(scene)
-    caps = render_module._CAPACITY_CACHE[render_module._capacity_key(scene)]
+    caps = caches.CAPACITIES[render_module.capacity_key(scene)]
     assert caps.pairs == _pow2(int(needs.pairs_needed * 1.25) + 1)
     assert caps.per_tile == _pow2(int(needs.per_tile_needed * 1.25) + 1)
     assert caps.pairs < _pow2(max(4096, scene.num_faces))
 
 
+@pytest.mark.slow  # ~20 s cold; in .ci/run's slow step
 def test_reserved_capacities_double_once_and_grow_with_a_larger_scene(tmp_path):
     """`reserve_capacities` (for fits that move the geometry under a trace) doubles what a
     scene needs, once; a scene of the same structure that fits keeps them; one that needs
@@ -147,11 +159,11 @@ def test_reserved_capacities_double_once_and_grow_with_a_larger_scene(tmp_path):
     small = load("small", (0.0, 0.0, 1.8), 40.0)
     middle = load("middle", (0.0, 0.3, 3.5), 40.0)
     top = load("top", (0.0, 3.0, 1.5), 70.0)
-    needs = [render_module._binning_needs(s) for s in (small, middle, top)]
+    needs = [binning.binning_needs(s) for s in (small, middle, top)]
     # (pairs, per tile): (408, 14), (782, 43), (576, 88) when this test was written
     assert needs[0].pairs_needed < needs[1].pairs_needed <= 2 * _pow2(needs[0].pairs_needed * 1.25 + 1)
-    render_module._CAPACITY_CACHE.clear()
-    render_module._RESERVED.clear()
+    caches.CAPACITIES.clear()
+    caches.RESERVED.clear()
     reserved = render_module.reserve_capacities(small)
     fitted = (_pow2(int(needs[0].pairs_needed * 1.25) + 1), _pow2(int(needs[0].per_tile_needed * 1.25) + 1))
     assert (reserved.pairs, reserved.per_tile) == (2 * fitted[0], 2 * fitted[1])

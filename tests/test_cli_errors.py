@@ -2,7 +2,7 @@
 field, a non-zero exit, no traceback, existing outputs unchanged byte for byte, no temporary
 files left behind.
 
-The table runs in-process through `diffphong.cli.main` (one jax import for all cases); a few
+The table runs in-process through `diffphong_apps.cli.main` (one jax import for all cases); a few
 cases also run as real subprocesses (`python -m diffphong ...`), in parallel, to check what a
 user sees on the terminal, C-level logging included.
 """
@@ -28,7 +28,7 @@ from diffphong.errors import DiffphongError
 sys.path.insert(0, os.path.dirname(__file__))
 import scenes  # noqa: E402
 
-HAVE_FIT = importlib.util.find_spec("diffphong.commands.fit") is not None
+HAVE_FIT = importlib.util.find_spec("diffphong_apps.commands.fit") is not None
 SENTINEL = b"existing output: must survive every failed run\x00\xff" * 8
 
 
@@ -387,7 +387,7 @@ def test_real_subprocesses(world):
         runs += [(_fit_argv(root, n), FIT_CASES[n][1]) for n in SUBPROCESS_FIT]
     env = dict(os.environ)
     env.pop("TF_CPP_MIN_LOG_LEVEL", None)  # the command line must keep stderr clean itself
-    procs = [subprocess.Popen([sys.executable, "-m", "diffphong", *argv], env=env,
+    procs = [subprocess.Popen([sys.executable, "-m", "diffphong_apps", *argv], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for argv, _ in runs]
     xla_noise = 0
@@ -422,13 +422,13 @@ def test_bad_program_cache_switch_is_one_line(world, monkeypatch):
 
 
 def test_bad_keep_memory_switch_is_one_line(world):
-    """DIFFPHONG_KEEP_MEMORY is read when diffphong loads, before the command line's handler
-    exists: the console entry point reports it as one line too (a fresh process)."""
+    """DIFFPHONG_KEEP_MEMORY is read by the command line before the command runs: a word
+    that is neither on nor off is one error line (a fresh process, the console entry point)."""
     root, good = world
     env = dict(os.environ, DIFFPHONG_KEEP_MEMORY="maybe")
     argv = ["render", str(root / "good.json"), "-o", str(root / "out" / "out.png")]
-    proc = subprocess.run([sys.executable, "-c", "import sys, diffphong_cli; "
-                           "sys.exit(diffphong_cli.main())", *argv],
+    proc = subprocess.run([sys.executable, "-c", "import sys, diffphong_apps; "
+                           "sys.exit(diffphong_apps.main())", *argv],
                           env=env, capture_output=True, text=True, timeout=300)
     _check_failure(root, proc.returncode, proc.stderr,
                    ["DIFFPHONG_KEEP_MEMORY='maybe'", "not an on/off switch"])

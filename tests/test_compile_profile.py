@@ -4,7 +4,7 @@ profiled compile that is a real compile even when the persistent cache holds the
 import jax
 import jax.numpy as jnp
 
-from diffphong.bench.compile_profile import kernel_sources, profile_compile
+from diffphong_apps.bench.compile_profile import kernel_sources, profile_compile
 
 
 def stage_one(x):

@@ -13,7 +13,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_demo_quick_recovers_every_parameter(tmp_path):
     out = tmp_path / "demo"
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    done = subprocess.run([sys.executable, "-m", "diffphong", "demo", "--quick", "--out",
+    done = subprocess.run([sys.executable, "-m", "diffphong_apps", "demo", "--quick", "--out",
                            str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr

@@ -27,6 +27,7 @@ def run_example(name: str, out) -> dict:
     return result
 
 
+@pytest.mark.slow  # ~15 s cold; in .ci/run's slow step
 def test_batch_render(tmp_path):
     r = run_example("batch_render", tmp_path)
     assert r["difference_light"] < 1e-4 and r["difference_shade"] < 1e-4

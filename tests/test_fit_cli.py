@@ -122,6 +122,7 @@ def test_empty_mask(capsys, files, tmp_path):
            "-o", files["out"], expect="no pixel")
 
 
+@pytest.mark.slow  # ~15 s cold; in .ci/run's slow step
 def test_fit_two_views(capsys, files):
     code, out = _run(capsys, files["start"], files["truth_exr"],
                      f"{files['other']}={files['other_exr']}", "--free", "diffuse,shininess",

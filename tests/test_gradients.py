@@ -25,7 +25,7 @@ import jax
 import pytest
 
 import diffphong
-from diffphong.cli import main as cli_main
+from diffphong_apps.cli import main as cli_main
 from diffphong.errors import DiffphongError
 from diffphong.gradcheck import gradcheck, scene_parameters
 from scenes import (icosphere, material, orthographic_camera, perspective_camera,
@@ -119,6 +119,7 @@ def _check_case(name, scene_files, **kwargs):
     return scene, report
 
 
+@pytest.mark.slow  # the soft float64 gradient of every leaf: ~60 s cold; in .ci/run's slow step
 def test_soft_all_leaves(x64, scene_files):
     scene, report = _check_case(FAST, scene_files)
     kinds = _kinds(report)
@@ -131,6 +132,7 @@ def test_soft_all_leaves(x64, scene_files):
     assert abs(by_name[("background", (0,))].finite_difference) > 1e-2
 
 
+@pytest.mark.slow  # ~30 s cold; in .ci/run's slow step
 def test_report_matches_hand_finite_difference(x64, scene_files):
     """The report's numbers are what they claim: one element recomputed here by hand."""
     import equinox as eqx

@@ -148,7 +148,9 @@ def test_reference_cases_differ_from_each_other(tmp_path):
         assert (np.abs(other - base).max(-1) > 1e-3).mean() > 0.02, changes
 
 
-@pytest.mark.parametrize("case", ["two-objects-phong", "near-cut-inside-ortho", "floor-behind-eye"])
+@pytest.mark.parametrize("case", ["two-objects-phong",
+                                  pytest.param("near-cut-inside-ortho", marks=pytest.mark.slow),
+                                  pytest.param("floor-behind-eye", marks=pytest.mark.slow)])
 def test_hard_matches_reference_in_float64(tmp_path, x64, case):
     """With jax_enable_x64 the renderer agrees with the float64 reference to rounding, except
     at pixel centres that lie on an edge (where either face is right)."""

@@ -76,7 +76,7 @@ def _synth_is_midway(folder: Path, lines: list[str]) -> bool:
 
 def _run_and_interrupt(argv, folder: Path, midway, signum) -> tuple[int, list[str], float]:
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    proc = subprocess.Popen([sys.executable, "-m", "diffphong", *argv], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "diffphong_apps", *argv], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import diffphong
-from diffphong.render import TRACE_COUNTS
+from diffphong.caches import TRACE_COUNTS
 
 from scenes import icosphere, material, scene_dict, write_scene
 

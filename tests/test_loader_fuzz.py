@@ -166,6 +166,7 @@ def _renders_finitely(scene) -> None:
     assert np.isfinite(image).all(), f"non-finite pixels for {scene}"
 
 
+@pytest.mark.slow  # 200 mutated scenes: ~25 s; in .ci/run's slow step
 @FUZZ
 @given(mutations=st.lists(mutation, min_size=1, max_size=3))
 def test_mutated_scene_loads_or_raises(folder, mutations):

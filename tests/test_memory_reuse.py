@@ -1,7 +1,9 @@
-"""`import diffphong` makes glibc keep freed memory (diffphong.memory): once the heap has
-grown to what a compiled program needs, its next runs reuse the freed buffers instead of
-faulting fresh zeroed pages in. Counted with the kernel's minor page faults per call, in
-fresh processes, against the same program with DIFFPHONG_KEEP_MEMORY=0."""
+"""`diffphong.keep_freed_memory()` makes glibc keep freed memory (diffphong.memory): once the
+heap has grown to what a compiled program needs, its next runs reuse the freed buffers
+instead of faulting fresh zeroed pages in. Counted with the kernel's minor page faults per
+call, in fresh processes, against the same program with glibc's defaults; the same through
+glibc's own variables (`memory.allocator_environment`, what the bench gives its workers);
+and `import diffphong` alone changes nothing, whatever DIFFPHONG_KEEP_MEMORY says."""
 
 import json
 import os
@@ -12,8 +14,10 @@ import sys
 import pytest
 
 PROBE = r"""
-import json, resource
+import json, os, resource
 import diffphong, diffphong.memory
+if os.environ.get("CALL_KEEP") == "1":
+    diffphong.keep_freed_memory()
 import jax, jax.numpy as jnp
 # 16 Mi floats: the barrier makes XLA materialize x * 2 + 1, a 64 MiB temporary buffer
 # that every call allocates and frees (the output is one number)
@@ -32,7 +36,8 @@ PAGES = (1 << 26) // 4096  # the 64 MiB buffer in 4 KiB pages
 
 
 def _probe(keep: str, probe: str = PROBE, **env) -> dict:
-    env = dict(os.environ, DIFFPHONG_KEEP_MEMORY=keep, JAX_PLATFORMS="cpu", **env)
+    base = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env = dict(base, CALL_KEEP=keep, DIFFPHONG_KEEP_MEMORY="1", JAX_PLATFORMS="cpu", **env)
     out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
                          timeout=300, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -56,9 +61,24 @@ def test_freed_buffers_are_reused_not_faulted_in_again():
     assert quiet >= 6, kept["faults"]
 
 
+@glibc
+def test_the_allocator_environment_keeps_memory_in_a_new_process():
+    """glibc's own variables, set before the process starts (the bench's workers), do what
+    the call does; `import diffphong` with DIFFPHONG_KEEP_MEMORY=1 alone does nothing."""
+    from diffphong.memory import allocator_environment
+
+    by_environment = _probe("0", **allocator_environment())
+    assert by_environment["kept"]
+    assert sum(n < 64 for n in by_environment["faults"][10:]) >= 6, by_environment["faults"]
+    imported = _probe("0")
+    assert not imported["kept"]
+    assert min(imported["faults"][10:]) >= PAGES // 2
+
+
 CAP_PROBE = r"""
 import ctypes, json, time
 import diffphong, diffphong.memory as memory
+memory.keep_freed_memory()
 import jax, jax.numpy as jnp
 f = jax.jit(lambda x: jax.lax.optimization_barrier(x * 2.0 + 1.0).sum())
 x = jnp.ones((1 << 24,), jnp.float32)

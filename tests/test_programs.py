@@ -12,7 +12,9 @@ import jax
 import numpy as np
 import pytest
 
-from diffphong.bench.common import sphere_mesh, sphere_scene
+from data_synth.catalogue import peer_sphere as sphere_scene
+from data_synth.catalogue import sphere_mesh
+from diffphong import caches
 
 render_module = importlib.import_module("diffphong.render")
 programs = importlib.import_module("diffphong.programs")
@@ -25,9 +27,9 @@ def store(tmp_path, monkeypatch):
     monkeypatch.setattr(programs, "enabled",
                         lambda: os.environ.get("DIFFPHONG_PROGRAM_CACHE", "1") != "0")
     monkeypatch.setattr(programs, "folder", lambda: str(tmp_path / "programs"))
-    programs.clear_loaded()
+    caches.PROGRAMS.clear()
     yield tmp_path / "programs"
-    programs.clear_loaded()
+    caches.PROGRAMS.clear()
 
 
 def _ordinary(scene):
@@ -55,21 +57,22 @@ def _flipped(subdivisions, width, height):
 
 def test_stored_program_is_loaded_without_tracing_and_renders_the_same(store):
     scene = sphere_scene(2, 48, 40)
-    before = dict(programs.STATS)
+    before = dict(caches.PROGRAM_STATS)
     first = np.asarray(render_module.render(scene))
-    assert programs.STATS["stored"] == before["stored"] + 1
+    assert caches.PROGRAM_STATS["stored"] == before["stored"] + 1
     assert len(_stored_files(store)) == 1
 
-    programs.clear_loaded()  # as a new process: only the file is left
-    traces = render_module.TRACE_COUNTS["render"]
+    caches.PROGRAMS.clear()  # as a new process: only the file is left
+    traces = caches.TRACE_COUNTS["render"]
     again = np.asarray(render_module.render(scene))
-    assert render_module.TRACE_COUNTS["render"] == traces  # loaded, not traced
-    assert programs.STATS["loaded"] == before["loaded"] + 1
+    assert caches.TRACE_COUNTS["render"] == traces  # loaded, not traced
+    assert caches.PROGRAM_STATS["loaded"] == before["loaded"] + 1
     np.testing.assert_array_equal(again, first)
     np.testing.assert_array_equal(again, _ordinary(scene))
     assert first.max() > 0.1  # a lit sphere, not an empty frame
 
 
+@pytest.mark.slow  # four structures: ~50 s cold; in .ci/run's slow step
 def test_another_structure_with_the_same_shapes_gets_its_own_program(store):
     scene = sphere_scene(2, 48, 40)
     image = np.asarray(render_module.render(scene))
@@ -77,15 +80,16 @@ def test_another_structure_with_the_same_shapes_gets_its_own_program(store):
               "flat shading": sphere_scene(2, 48, 40, shading="flat"),
               "soft mode": sphere_scene(2, 48, 40, mode="soft", k=4)}
     for count, (change, other) in enumerate(others.items(), start=2):
-        programs.clear_loaded()
-        traces = render_module.TRACE_COUNTS["render"]
+        caches.PROGRAMS.clear()
+        traces = caches.TRACE_COUNTS["render"]
         image_other = np.asarray(render_module.render(other))
-        assert render_module.TRACE_COUNTS["render"] == traces + 1, change  # traced, not loaded
+        assert caches.TRACE_COUNTS["render"] == traces + 1, change  # traced, not loaded
         assert len(_stored_files(store)) == count, change
         np.testing.assert_array_equal(image_other, _ordinary(other), err_msg=change)
         assert np.abs(image_other - image).max() > 0.05, change  # they do render differently
 
 
+@pytest.mark.slow  # ~10 s cold; in .ci/run's slow step
 def test_a_damaged_or_foreign_file_is_replaced(store):
     scene = sphere_scene(2, 32, 32)
     reference = np.asarray(render_module.render(scene))
@@ -94,14 +98,14 @@ def test_a_damaged_or_foreign_file_is_replaced(store):
     for damaged in (blob[: len(blob) // 2],                        # truncated
                     blob.replace(b"('entry', 'render')", b"('entry', 'rendex')", 1)):  # other key
         path.write_bytes(damaged)
-        programs.clear_loaded()
-        unusable = programs.STATS["unusable"]
+        caches.PROGRAMS.clear()
+        unusable = caches.PROGRAM_STATS["unusable"]
         np.testing.assert_array_equal(np.asarray(render_module.render(scene)), reference)
-        assert programs.STATS["unusable"] == unusable + 1
-    programs.clear_loaded()  # the file was written again, whole: the next process loads it
-    loaded = programs.STATS["loaded"]
+        assert caches.PROGRAM_STATS["unusable"] == unusable + 1
+    caches.PROGRAMS.clear()  # the file was written again, whole: the next process loads it
+    loaded = caches.PROGRAM_STATS["loaded"]
     np.testing.assert_array_equal(np.asarray(render_module.render(scene)), reference)
-    assert programs.STATS["loaded"] == loaded + 1
+    assert caches.PROGRAM_STATS["loaded"] == loaded + 1
 
 
 def test_traced_calls_and_unkeyable_structures_take_the_ordinary_path(store):
@@ -123,17 +127,19 @@ def test_traced_calls_and_unkeyable_structures_take_the_ordinary_path(store):
 _CHILD = """
 import json, sys
 import numpy as np
-from diffphong.cli import enable_compile_cache
+from diffphong import enable_compile_cache
 enable_compile_cache()
 import diffphong.render, diffphong.programs as programs
 render_module = sys.modules["diffphong.render"]
-from diffphong.bench.common import sphere_scene
+from data_synth.catalogue import peer_sphere as sphere_scene
+from diffphong import caches
 image = np.asarray(render_module.render(sphere_scene(2, 48, 40)))
-print(json.dumps({"traces": render_module.TRACE_COUNTS["render"], "stats": programs.STATS,
+print(json.dumps({"traces": caches.TRACE_COUNTS["render"], "stats": caches.PROGRAM_STATS,
                   "sum": float(image.astype(np.float64).sum()), "bytes": image.tobytes().hex()}))
 """
 
 
+@pytest.mark.slow  # two fresh processes: ~15 s; in .ci/run's slow step
 def test_a_second_process_loads_the_program_the_first_stored(tmp_path):
     env = dict(os.environ, DIFFPHONG_CACHE_DIR=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
     env.pop("DIFFPHONG_PROGRAM_CACHE", None)  # the command line's default: stored programs on
@@ -159,7 +165,7 @@ def test_the_key_holds_where_the_array_leaves_are(store):
 
     a = jnp.arange(4.0)
     first = programs.run("test-places", impl, impl, (a, "x"))
-    programs.clear_loaded()
+    caches.PROGRAMS.clear()
     second = programs.run("test-places", impl, impl, ("x", a))
     np.testing.assert_array_equal(np.asarray(first), 2.0 * np.arange(4.0))
     np.testing.assert_array_equal(np.asarray(second), 3.0 * np.arange(4.0))

@@ -168,6 +168,7 @@ def test_degenerate_faces_warn_and_cover_no_pixels(tmp_path):
     np.testing.assert_allclose(b, a, atol=1e-6)
 
 
+@pytest.mark.slow  # ~15 s cold; in .ci/run's slow step
 def test_degenerate_faces_keep_gradients_finite(tmp_path):
     """Vertex, light and material gradients with zero-area faces present, hard and soft."""
     import dataclasses

@@ -67,7 +67,13 @@ CASES["far-cut-gouraud-s0.003-g0.0001-k8"] = (
     perspective_camera(eye=(0.3, 0.5, 3.0), far=3.0), "gouraud", 3e-3, 1e-4, 8)
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# the default run covers each projection, shading mode and K; the rest runs in the slow step
+SLOW_CASES = {"perspective-flat-s0.003-g0.0001-k8", "orthographic-gouraud-s0.003-g0.01-k4",
+              "near-cut-inside-phong-s0.003-g0.01-k8"}
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES
+                                  else c for c in CASES])
 def test_soft_matches_reference(tmp_path, case):
     scene, meshes = _scene(*CASES[case])
     path = write_scene(tmp_path, scene, meshes)
@@ -83,7 +89,8 @@ def test_soft_matches_reference(tmp_path, case):
 
 
 @pytest.mark.parametrize("case", ["perspective-gouraud-s0.003-g0.01-k4",
-                                  "near-cut-inside-flat-s0.0001-g0.0001-k4"])
+                                  pytest.param("near-cut-inside-flat-s0.0001-g0.0001-k4",
+                                               marks=pytest.mark.slow)])
 def test_soft_matches_reference_in_float64(tmp_path, x64, case):
     """With jax_enable_x64 the renderer agrees with the float64 reference to rounding."""
     scene, meshes = _scene(*CASES[case])

@@ -194,7 +194,7 @@ def _run(path, mode, inputs=None):
         jax.config.update("jax_enable_x64", previous)
 
 
-@pytest.fixture(scope="module", params=["soft", pytest.param("hard", marks=pytest.mark.slow)])
+@pytest.fixture(scope="module", params=["hard", pytest.param("soft", marks=pytest.mark.slow)])
 def results(request, scene_file):
     mode = request.param
     r32 = _run(scene_file, mode)

@@ -158,10 +158,11 @@ def _shared(scene):
 
 def _cli(*args, cwd=ROOT):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    return subprocess.run([sys.executable, "-m", "diffphong", *args], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "diffphong_apps", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow  # ~25 s cold; in .ci/run's slow step
 def test_synth_command_writes_the_dataset_and_refuses_bad_input(tmp_path):
     out = tmp_path / "ds"
     done = _cli("synth", str(out), "--count", "2", "--seed", "4", "--size", "16x12",

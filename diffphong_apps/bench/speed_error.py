@@ -24,7 +24,7 @@ def _downsample(image: np.ndarray, factor: int) -> np.ndarray:
 
 def reference_image(side: int, subdivisions: int, shading: str) -> np.ndarray:
     """float64, the finest mesh, 4x supersampled (16 samples a pixel), box-downsampled."""
-    from ..render import render
+    from diffphong.render import render
     _x64(True)
     try:
         scene = sphere_scene(subdivisions, 4 * side, 4 * side, shading=shading)
@@ -34,7 +34,7 @@ def reference_image(side: int, subdivisions: int, shading: str) -> np.ndarray:
 
 
 def _measure(scene, reference, repeats, supersample=1):
-    from ..render import render
+    from diffphong.render import render
     timing = time_call(lambda: render(scene), repeats)
     image = np.asarray(render(scene), np.float64)
     if supersample > 1:
@@ -119,7 +119,7 @@ def plot(tables, folder):
     ax.set_xlabel("ms per frame")
     ax.set_ylabel("RMSE against the converged reference")
     ax.legend()
-    from ..atomic import atomic_path
+    from diffphong.atomic import atomic_path
     path = f"{folder}/speed_error.png"
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")

@@ -1,7 +1,8 @@
 """`diffphong render | fit | fit-batch | synth | gradcheck | bench | demo`.
 
-Each command lives in `diffphong.commands.<name>` with `add_arguments(parser)` and
-`run(args) -> int`. Every failure is one `error: ...` line on stderr and a non-zero exit
+The parser comes from `arguments.py` (standard library only, so `diffphong --help` loads no
+JAX); each command's module, `commands/<name>.py` with `run(args) -> int`, is imported only
+when that command runs. Every failure is one `error: ...` line on stderr and a non-zero exit
 (`--debug` shows the traceback); outputs are written atomically by the commands.
 """
 
@@ -9,19 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import os
 import sys
 
-COMMANDS = {
-    "render": "render a scene file to an image",
-    "fit": "fit named parameters of a scene to target images",
-    "fit-batch": "fit every scene of a dataset folder (batched, sharded across devices)",
-    "synth": "write a dataset of random synthetic scenes with ground truth",
-    "gradcheck": "compare autodiff gradients with float64 finite differences",
-    "bench": "run the benchmarks (speed against error, scaling, peers)",
-    "demo": "render a synthetic scene, perturb it, fit it back, report",
-}
+from . import arguments
 
 
 class _Parser(argparse.ArgumentParser):
@@ -31,7 +23,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _module(name: str):
-    return importlib.import_module(f"diffphong.commands.{name.replace('-', '_')}")
+    return importlib.import_module(f"diffphong_apps.commands.{name.replace('-', '_')}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,29 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="do not use JAX's persistent compilation cache")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for name, help_text in COMMANDS.items():
-        if importlib.util.find_spec(f"diffphong.commands.{name.replace('-', '_')}") is None:
-            continue  # a command whose module is not installed in this build
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        _module(name).add_arguments(p)
+    for name, help_text in arguments.COMMANDS.items():
+        arguments.add_arguments(name, sub.add_parser(name, help=help_text, description=help_text))
     return parser
-
-
-def enable_compile_cache() -> None:
-    """JAX's persistent compilation cache (`~/.cache/diffphong/jax` or `DIFFPHONG_CACHE_DIR`)
-    and, beside it, stored render programs (`diffphong.programs`): a second run of a scene
-    structure neither recompiles nor retraces its render."""
-    import jax
-
-    folder = os.environ.get("DIFFPHONG_CACHE_DIR",
-                            os.path.join(os.path.expanduser("~"), ".cache", "diffphong", "jax"))
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError:
-        return  # a read-only home: run without the cache rather than fail
-    jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def _terminate(signum, frame):
@@ -71,7 +43,7 @@ def _terminate(signum, frame):
     # writers then remove their temporary files and nothing half-written is left behind.
     # The stop is also recorded: if the exception is dropped (Python ignores exceptions
     # raised in finalizers), the next publishing rename raises it again (atomic.check_stop).
-    from .atomic import request_stop
+    from diffphong.atomic import request_stop
 
     request_stop()
     raise KeyboardInterrupt
@@ -88,7 +60,7 @@ def _install_signal_and_warning_handlers():
     import threading
     import warnings
 
-    from .atomic import request_stop
+    from diffphong.atomic import request_stop
 
     previous_warning = warnings.showwarning
     previous = {}
@@ -124,21 +96,19 @@ def main(argv: list[str] | None = None) -> int:
     # from the persistent cache; keep the command line's stderr to our own lines.
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(argv)  # --help and usage errors end here, before JAX loads
     restore = _install_signal_and_warning_handlers()
     try:
-        return _main(argv)
+        return _run(args)
     finally:
         restore()
 
 
-def _main(argv: list[str]) -> int:
-    from .errors import DiffphongError
+def _run(args) -> int:
+    from diffphong.errors import DiffphongError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        if not args.no_compile_cache:
-            enable_compile_cache()
+        _set_up_process(args)
         return int(_module(args.command).run(args) or 0)
     except DiffphongError as exc:
         if args.debug:
@@ -156,6 +126,20 @@ def _main(argv: list[str]) -> int:
         sys.stderr.write(f"error: internal error ({type(exc).__name__}: {exc}); "
                          "rerun with --debug for the traceback\n")
         return 1
+
+
+def _set_up_process(args) -> None:
+    """What the command line turns on for its own process (the library never does it on
+    import): JAX's persistent compilation cache, and kept freed memory where
+    DIFFPHONG_KEEP_MEMORY says so (`diffphong bench` turns it on itself)."""
+    from diffphong import enable_compile_cache, keep_freed_memory
+    from diffphong.environment import flag
+    from diffphong.memory import ENV
+
+    if flag(ENV, False):
+        keep_freed_memory()
+    if not args.no_compile_cache:
+        enable_compile_cache()
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ def _material_light_grad(fn):
 
 
 def run(quick: bool) -> list[Table]:
-    from ..render import rasterize, render, shade_fragments
+    from diffphong.render import rasterize, render, shade_fragments
 
     sub, side = (3, 64) if quick else (5, 256)
     repeats = 3 if quick else 7

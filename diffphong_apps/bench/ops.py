@@ -6,7 +6,7 @@ leaf, as in the Mitsuba comparison) is compiled once, then run under `jax.profil
 the trace's per-operation events are summed per XLA operation and matched to the JAX
 operation that produced each (the `op_name` metadata of the compiled HLO). Forward
 operations are the `jvp(...)` part, backward ones the `transpose(jvp(...))` part; the
-selection pass is the `while` loop of `raster._select` (forward only, no gradient). The
+selection pass is the `while` loop of `raster.select_candidates` (forward only, no gradient). The
 hard summary also counts the operation runs per frame and the time in operations under
 0.1 ms, which tell a frame made of many tiny operations from one of a few large ones.
 """
@@ -52,7 +52,7 @@ def op_profile(scene, repeats: int = 3, *, backward: bool = True
     import equinox as eqx
     import jax
 
-    from ..render import render
+    from diffphong.render import render
 
     fn = loss_grad(scene) if backward else render
     params, static = eqx.partition(scene, eqx.is_array)

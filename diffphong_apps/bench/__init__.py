@@ -44,7 +44,7 @@ def machine_markdown(info: dict) -> str:
 
 
 def run_benchmarks(names: list[str] | None, quick: bool, out: str, stream=sys.stdout) -> list[Table]:
-    from ..atomic import atomic_write_json, atomic_write_text
+    from diffphong.atomic import atomic_write_json, atomic_write_text
 
     names = list(FAMILIES) if not names else names
     os.makedirs(out, exist_ok=True)
@@ -52,12 +52,12 @@ def run_benchmarks(names: list[str] | None, quick: bool, out: str, stream=sys.st
     info["quick"] = quick
     atomic_write_json(os.path.join(out, "machine.json"), info)
     tables, plots = [], []
-    from ..render import _CAPACITY_CACHE
+    from diffphong import clear_caches
     for name in names:
         module = family(name)
-        # Capacities only grow within a process (render.py); a family that ran a wide soft
-        # sigma must not leave the next one sorting oversized pair lists.
-        _CAPACITY_CACHE.clear()
+        # Capacities only grow within a process (diffphong.caches); a family that ran a wide
+        # soft sigma must not leave the next one sorting oversized pair lists.
+        clear_caches()
         found = module.run(quick)
         for table in found:
             stream.write(table.to_markdown() + "\n")

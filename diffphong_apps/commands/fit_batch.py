@@ -27,30 +27,9 @@ import os
 import re
 import sys
 
-from ..errors import DiffphongError
+from diffphong.errors import DiffphongError
 
 IMAGE_EXTENSIONS = (".exr", ".hdr", ".tif", ".tiff", ".png")
-
-
-def add_arguments(p):
-    p.add_argument("dataset", help="dataset folder (index.json, or X.json + X.exr pairs)")
-    p.add_argument("--free", help="comma-separated parameters to fit (default: the "
-                                  "dataset index's \"free\")")
-    p.add_argument("-o", "--output", required=True, help="results folder (created)")
-    p.add_argument("--batch-size", type=int, default=64,
-                   help="problems per compiled call (default 64; rounded up to a multiple "
-                        "of the device count)")
-    p.add_argument("--solver", default="lm", help="lm (default), gauss-newton, dogleg, bfgs")
-    p.add_argument("--max-steps", type=int, default=100, help="solver steps (default 100)")
-    p.add_argument("--limit", type=int, help="fit only the first LIMIT problems")
-    p.add_argument("--quiet", action="store_true", help="no progress bars, no table")
-    p.add_argument("--distributed", action="store_true",
-                   help="run under jax.distributed (every process runs this same command); "
-                        "coordinator from --coordinator/--num-processes/--process-id, the "
-                        "DIFFPHONG_* variables, or the cluster's own (SLURM...)")
-    p.add_argument("--coordinator", help="host:port of process 0 (with --distributed)")
-    p.add_argument("--num-processes", type=int, help="number of processes (with --distributed)")
-    p.add_argument("--process-id", type=int, help="this process's id (with --distributed)")
 
 
 # ----------------------------------------------------------------------------- the dataset
@@ -124,8 +103,8 @@ def _loader(entries):
     def load(i):
         import numpy as np
 
-        from ..images import read_image
-        from ..scene import load_scene
+        from diffphong.images import read_image
+        from diffphong.scene import load_scene
 
         e = entries[i]
         scene = load_scene(e["start"])
@@ -189,7 +168,7 @@ def run(args) -> int:
     import jax
 
     from fitting.distributed import fit_distributed
-    from ..scene import load_scene
+    from diffphong.scene import load_scene
 
     entries, index_free = read_dataset(args.dataset)
     entries = entries[:args.limit] if args.limit else entries
@@ -223,7 +202,7 @@ def run(args) -> int:
 
 def write_results(folder: str, records: list[dict], free: str) -> list[dict]:
     """Writes NAME.json per record and summary.csv (last), atomically; returns the rows."""
-    from ..atomic import atomic_write_json, atomic_write_text
+    from diffphong.atomic import atomic_write_json, atomic_write_text
 
     os.makedirs(folder, exist_ok=True)
     rows = []

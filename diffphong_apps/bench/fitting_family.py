@@ -3,7 +3,7 @@ relative error of the truth, per solver (Levenberg-Marquardt, Gauss-Newton, dogl
 through `fitting.fit`; optax Adam, `fitting.adam.fit_adam`, as the first-order baseline),
 per image size, noise-free and with Gaussian noise on the target.
 
-The scene is `fitting.bench`'s: an icosphere of 5,120 faces, 11 free numbers (diffuse and
+The scene is `diffphong_apps.bench.fit_problems`'s: an icosphere of 5,120 faces, 11 free numbers (diffuse and
 specular triples, shininess, attenuation_k, light position), every one started 30-45% away.
 The error of a point is the maximum over the free numbers of |x - x_true| / |x_true|.
 
@@ -64,7 +64,7 @@ def first_time(curve: dict, threshold: float):
 def _timed_fit(start, target, truth, layout, x_true, solver):
     """One warm `fitting.fit`, every step stamped with common.clock: (curve, result)."""
     import fitting
-    from fitting.bench import FREE, relative_errors
+    from diffphong_apps.bench.fit_problems import FREE, relative_errors
 
     stamps = []
     t0 = common.clock()
@@ -86,7 +86,7 @@ def _timed_fit(start, target, truth, layout, x_true, solver):
 
 def _timed_adam(start, target, truth, layout, x_true, lr, steps):
     from fitting.adam import fit_adam
-    from fitting.bench import FREE, relative_errors
+    from diffphong_apps.bench.fit_problems import FREE, relative_errors
 
     stop = lambda theta: relative_errors(layout, theta, x_true).max() <= THRESHOLDS[-1]
     res = fit_adam(start, target, FREE, learning_rate=lr, steps=steps, stop=stop,
@@ -105,7 +105,7 @@ def _prepare(start, target):
     """What every fit does before solving: check the inputs and build the problem (one
     rasterization and the per-pixel cache); returns an array of it to block on."""
     import fitting
-    from fitting.bench import FREE
+    from diffphong_apps.bench.fit_problems import FREE
 
     scenes, targets, sqrt_w = fitting.check_inputs(start, target, None, None, "lm", 1, 0)
     problem = fitting.build_problem(scenes, targets, fitting.make_layout(FREE, scenes), sqrt_w)
@@ -134,7 +134,7 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
     """The family's tables for the given cases (run() picks them for quick and full)."""
     import diffphong
     import fitting
-    from fitting.bench import FREE, benchmark_problem, relative_errors
+    from diffphong_apps.bench.fit_problems import FREE, benchmark_problem, relative_errors
 
     table = FittingTable(
         "fitting", "Fitting: time to a parameter error, per solver",
@@ -207,7 +207,7 @@ def measure(sizes, noises, solvers=SOLVERS, adam_lrs=(3e-3, 1e-2, 3e-2, 1e-1),
                     target_rows.append((size, name, 1e3 * render_s, 1e3 * prepare_s, t4, ratio,
                                         render_min, curve))
     table.notes += [
-        ("scene: fitting.bench (icosphere, 5,120 faces; 11 free numbers: diffuse and specular "
+        ("scene: diffphong_apps.bench.fit_problems (icosphere, 5,120 faces; 11 free numbers: diffuse and specular "
         "triples, shininess, attenuation_k, light position; each started 30-45% away); error: "
         "max over the free numbers of |x - x_true| / |x_true|; float32"),
         ("times: wall clock after compilation (a cold fit of each solver and case first), from "
@@ -286,7 +286,7 @@ def plot(tables, folder) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..atomic import atomic_path, atomic_write_text
+    from diffphong.atomic import atomic_path, atomic_write_text
 
     table = next((t for t in tables if t.name == "fitting"), None)
     if table is None or not getattr(table, "curves", None):

@@ -7,18 +7,7 @@ import os
 import sys
 import time
 
-from ..errors import DiffphongError
-from ..scene import SHADINGS
-
-
-def add_arguments(p):
-    p.add_argument("scene", help="scene file (JSON, see SCENE_FORMAT.md)")
-    p.add_argument("-o", "--output", required=True,
-                   help="output image (.exr/.hdr/.tif linear, .png/.jpg sRGB)")
-    p.add_argument("--shading", choices=SHADINGS, help="override the scene's shading mode")
-    p.add_argument("--width", type=int, help="override the image width")
-    p.add_argument("--height", type=int, help="override the image height")
-    p.add_argument("--mode", choices=("hard", "soft"), help="override raster.mode")
+from diffphong.errors import DiffphongError
 
 
 def check_output_path(path: str) -> None:
@@ -30,12 +19,13 @@ def check_output_path(path: str) -> None:
 def run(args) -> int:
     import jax
 
-    from ..images import write_image
-    from ..render import TRACE_COUNTS, render
-    from ..scene import load_scene
+    from diffphong.images import write_image
+    from diffphong import render
+    from diffphong.caches import TRACE_COUNTS
+    from diffphong.scene import load_scene
 
-    from ..images import EXTENSIONS
-    from ..validate import check_image_size
+    from diffphong.images import EXTENSIONS
+    from diffphong.validate import check_image_size
 
     check_output_path(args.output)
     # Everything that can be checked before the (slow) render is checked first.

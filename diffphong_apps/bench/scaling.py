@@ -74,11 +74,11 @@ def compile_table(quick: bool) -> Table:
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     table.notes.append("each row is a fresh process; the warm rows reuse the cache the cold "
-                       "row of the same mode wrote (cli.enable_compile_cache)")
+                       "row of the same mode wrote (diffphong.enable_compile_cache)")
     table.notes.append("with a user's default settings: freed memory is not kept "
-                       "(DIFFPHONG_KEEP_MEMORY=0, whatever the bench runs with), because the "
-                       "single malloc arena that keeping needs costs compiles about 18% more CPU "
-                       "(BENCHMARKS.md, 2026-12-17)")
+                       "(glibc's defaults, whatever the bench runs with), because the single "
+                       "malloc arena that keeping needs costs compiles about 18% more CPU "
+                       "(BENCHMARKS.md, \"Kept freed memory\")")
     table.notes.append("XLA cache only: JAX's persistent cache alone "
                        "(DIFFPHONG_PROGRAM_CACHE=0), so a warm process still traces and lowers "
                        "the render before it finds the executable; + stored program: the "

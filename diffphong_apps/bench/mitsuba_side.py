@@ -99,7 +99,7 @@ def _mitsuba_calls(mi, dr, ply, side):
 def run(quick: bool) -> list[Table]:
     import jax
 
-    from ..render import render
+    from diffphong.render import render
 
     table = Table("mitsuba", "Side by side with Mitsuba 3 (llvm_ad_rgb), same mesh and camera",
                   ["faces", "pixels", "ours hard forward ms", "Mitsuba direct 1spp ms",

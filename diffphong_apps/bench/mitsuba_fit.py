@@ -341,7 +341,7 @@ def plot(tables, out_dir) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..atomic import atomic_path
+    from diffphong.atomic import atomic_path
 
     table = next(t for t in tables if t.name == "mitsuba_fit")
     curves = getattr(table, "curves", None)

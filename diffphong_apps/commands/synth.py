@@ -6,24 +6,7 @@ import re
 import sys
 import time
 
-from ..errors import DiffphongError
-
-
-def add_arguments(p):
-    from data_synth.sampler import MESH_KINDS
-
-    p.add_argument("outdir", help="output folder (created; its parent must exist)")
-    p.add_argument("--count", type=int, default=10, help="number of scenes (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the whole dataset (default 0)")
-    p.add_argument("--size", default="64x48", help="image size WxH (default 64x48)")
-    p.add_argument("--mesh", choices=MESH_KINDS,
-                   help="one mesh kind for every scene (default: icosphere, blob or torus)")
-    p.add_argument("--lights", default="1", help="lights per scene: N or LOW-HIGH (default 1)")
-    p.add_argument("--no-attenuation", action="store_true",
-                   help="write scenes with attenuation_k null")
-    p.add_argument("--detail", type=int, default=3,
-                   help="mesh detail (icosphere subdivisions; default 3, 1280 faces)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+from diffphong.errors import DiffphongError
 
 
 def _size(text: str) -> tuple[int, int]:

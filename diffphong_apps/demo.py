@@ -20,23 +20,6 @@ FREE = ("ambient", "diffuse", "specular", "shininess", "attenuation_k", "light_p
 CHANNELS = ("r", "g", "b")
 
 
-def demo_scene(size: int) -> dict[str, Any]:
-    """The demo's ground truth (SCENE_FORMAT.md JSON; its mesh file is "sphere.obj")."""
-    return {
-        "image": {"width": size, "height": size, "background": [0.02, 0.02, 0.03]},
-        "camera": {"eye": [0.0, 0.6, 3.4], "target": [0.0, 0.0, 0.0], "fov_y_deg": 40.0,
-                   "near": 0.5, "far": 10.0},
-        "ambient_light": 0.2,
-        "lights": [{"position": [2.0, 2.5, 2.5], "intensity": 5.0},
-                   {"position": [-3.0, 0.5, 1.5], "intensity": [1.0, 1.2, 1.6]}],
-        "attenuation_k": 1.0,
-        "shading": "phong",
-        "objects": [{"mesh": "sphere.obj", "material": {
-            "ambient": [0.25, 0.2, 0.15], "diffuse": [0.75, 0.45, 0.25],
-            "specular": [0.5, 0.5, 0.5], "shininess": 30.0}}],
-    }
-
-
 def _rows(names, truth, start, fitted, errors) -> list[tuple[str, float, float, float, Any]]:
     """One row per number: (label, truth, start, fitted, standard error or None)."""
     rows = []
@@ -78,10 +61,11 @@ def run_demo(out: str, quick: bool = False, seed: int = 0, noise: float = 0.0,
 
     import fitting
     from data_synth import icosphere, parameter_values, perturb_scene, write_scene
+    from data_synth.catalogue import demo_scene
 
-    from .errors import DiffphongError
-    from .render import render
-    from .scene import load_scene, save_scene
+    from diffphong.errors import DiffphongError
+    from diffphong.render import render
+    from diffphong.scene import load_scene, save_scene
 
     if not (np.isfinite(noise) and noise >= 0):
         raise DiffphongError(f"--noise: {noise} is not allowed; a number >= 0 is needed")
@@ -133,8 +117,8 @@ def _write_outputs(out, target, start_image, fitted_image, result, picture) -> d
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .atomic import atomic_path
-    from .images import srgb_encode, write_image
+    from diffphong.atomic import atomic_path
+    from diffphong.images import srgb_encode, write_image
 
     residual = np.abs(fitted_image - target).max(axis=2)
     files = {}

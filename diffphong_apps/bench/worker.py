@@ -1,4 +1,4 @@
-"""One benchmark case in a fresh process: `python -m diffphong.bench.worker JSON`.
+"""One benchmark case in a fresh process: `python -m diffphong_apps.bench.worker JSON`.
 
 Prints one JSON line: first-call and steady times of the forward render (and of the
 forward+backward when asked), and the process's peak resident memory. A fresh process is
@@ -29,9 +29,9 @@ def main(spec: dict) -> dict:
     if spec.get("x64"):
         jax.config.update("jax_enable_x64", True)
     if spec.get("cache_dir"):
-        from ..cli import enable_compile_cache
+        from diffphong import enable_compile_cache
         enable_compile_cache()
-    from ..render import render
+    from diffphong.render import render
     from .common import block, loss_grad, sphere_scene, time_call
 
     scene = sphere_scene(spec["subdivisions"], spec["width"], spec["height"],

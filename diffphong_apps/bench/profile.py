@@ -13,20 +13,19 @@ from .common import Table, sphere_scene, time_call
 
 
 def _stages(scene, repeats):
-    from .. import raster
-    from ..render import _CAPACITY_CACHE, _capacity_key, _rasterize_impl, _shade_impl, rasterize
-    from ..shading import scene_geometry
+    from diffphong import (caches, canonicalize, capacity_key, raster, rasterize,
+                           rasterize_geometry, scene_geometry, shade_and_blend)
 
     fragments = rasterize(scene)
-    caps = _CAPACITY_CACHE[_capacity_key(scene)]
+    caps = caches.CAPACITIES[capacity_key(canonicalize(scene))]
     soft = scene.raster.mode == "soft"
     k = scene.raster.faces_per_pixel if soft else 1
     w, h = scene.width, scene.height
 
     @jax.jit
     def geometry(s):
-        from ..camera import view_to_screen, world_to_view
-        from ..clip import clip_faces, unclipped_faces
+        from diffphong.camera import view_to_screen, world_to_view
+        from diffphong.clip import clip_faces, unclipped_faces
         g = scene_geometry(s)
         view = world_to_view(s.camera, g.vertices)[g.faces]
         pieces = (clip_faces(view, s.camera.near, s.camera.far) if caps.clip
@@ -37,10 +36,10 @@ def _stages(scene, repeats):
 
     screen, depth, ok = geometry(scene)
     thr2 = scene.raster.sigma * raster.COVERAGE_LOGIT if soft else jnp.zeros((), screen.dtype)
-    select = jax.jit(lambda sc, d, o, t: raster._select(sc, d, o, w, h, jnp.sqrt(t), t, k, soft,
+    select = jax.jit(lambda sc, d, o, t: raster.select_candidates(sc, d, o, w, h, jnp.sqrt(t), t, k, soft,
                                                         True, caps))
-    full = eqx.filter_jit(lambda s: _rasterize_impl(s, scene_geometry(s), caps))
-    shade = eqx.filter_jit(lambda s, f: _shade_impl(s, scene_geometry(s), f))
+    full = eqx.filter_jit(lambda s: rasterize_geometry(s, scene_geometry(s), caps))
+    shade = eqx.filter_jit(lambda s, f: shade_and_blend(s, scene_geometry(s), f))
     t = lambda fn: 1e3 * time_call(fn, repeats)["median"]
     out = {"geometry, clip, cull": t(lambda: geometry(scene)),
            "selection pass": t(lambda: select(screen, depth, ok, thr2)),
@@ -76,7 +75,7 @@ def run(quick: bool) -> list[Table]:
 
 def compile_table(sub: int, side: int, modes=("hard", "soft"), top: int = 12) -> Table:
     """A render's cold compile, by phase and by the source function of each kernel."""
-    from ..render import _render_impl, canonicalize, counted_capacities
+    from diffphong import canonicalize, counted_capacities, render_with_capacities
     from .compile_profile import profile_compile
 
     table = Table("compile_profile", "Where a render's cold compile goes (XLA's trace of it)",
@@ -84,7 +83,7 @@ def compile_table(sub: int, side: int, modes=("hard", "soft"), top: int = 12) ->
     for mode in modes:
         scene = canonicalize(sphere_scene(sub, side, side, mode=mode, k=8))
         caps = counted_capacities(scene)  # what render() compiles with
-        lowered = jax.jit(lambda s, caps=caps: _render_impl(s, caps)).lower(scene)
+        lowered = jax.jit(lambda s, caps=caps: render_with_capacities(s, caps)).lower(scene)
         prof = profile_compile(lowered)
         row = lambda part, kernels, seconds: table.add(mode, scene.num_faces, f"{side}x{side}",
                                                        part, kernels, seconds)

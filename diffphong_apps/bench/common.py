@@ -19,6 +19,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# the catalogue's scenes, under the names the families use
+from data_synth.catalogue import SUBDIVISIONS, sphere_mesh  # noqa: F401
+from data_synth.catalogue import peer_sphere as sphere_scene  # noqa: F401
+
 #: the clock of every timing (tests replace it to check that tables show what was measured)
 clock = time.perf_counter
 
@@ -83,48 +87,13 @@ def round_ratios(a: dict, b: dict, key: str = "times") -> tuple[float, float, fl
 
 # ----------------------------------------------------------------------------- scenes
 
-SUBDIVISIONS = {1280: 3, 5120: 4, 20480: 5, 81920: 6, 327680: 7, 1310720: 8}
-
-
-def sphere_mesh(subdivisions: int):
-    from data_synth.meshes import icosphere
-    return icosphere(subdivisions)
-
-
-def sphere_scene(subdivisions: int = 5, width: int = 256, height: int = 256, *, mode="hard",
-                 k: int = 8, shading: str = "phong", sigma: float = 1e-4, gamma: float = 1e-4,
-                 lights: int = 1, attenuation: bool = True, specular: float = 0.4,
-                 mesh=None):
-    """The peers' benchmark scene (ANCHORS.md): a unit icosphere, camera at distance 3 with
-    a 45 degree field of view, point lights; float dtype follows jax_enable_x64."""
-    import jax.numpy as jnp
-
-    from ..scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject,
-                         StaticArray)
-    v, f = sphere_mesh(subdivisions) if mesh is None else mesh
-    dt = jnp.result_type(float)
-    a = lambda x: jnp.asarray(x, dt)
-    obj = SceneObject(mesh=Mesh(vertices=a(v), normals=None, faces=StaticArray(f)),
-                      material=Material(ambient=a([0.1] * 3), diffuse=a([0.7, 0.5, 0.3]),
-                                        specular=a([specular] * 3), shininess=a(20.0)))
-    positions = [[2.0, 2.0, 3.0], [-2.5, 1.0, 2.0], [0.5, -2.0, 3.0], [1.5, 3.0, -1.0]]
-    light_list = tuple(Light(position=a(positions[i % 4]), intensity=a([1.0] * 3))
-                       for i in range(lights))
-    camera = Camera(eye=a([0.0, 0.0, 3.0]), target=a([0.0] * 3), up=a([0.0, 1.0, 0.0]),
-                    fov_y_deg=a(45.0), ortho_height=a(2.0), near=a(0.1), far=a(100.0))
-    return Scene(background=a([0.0] * 3), camera=camera, ambient_light=a([0.2] * 3),
-                 lights=light_list, attenuation_k=a(1.0) if attenuation else None,
-                 raster=Raster(sigma=a(sigma), gamma=a(gamma), mode=mode, faces_per_pixel=k),
-                 objects=(obj,), width=width, height=height, shading=shading)
-
-
 def loss_grad(scene):
     """A jitted function: gradient of the image sum with respect to every leaf of `scene`
     (vertices, material, lights, camera): the forward+backward measured against peers."""
     import equinox as eqx
     import jax.numpy as jnp
 
-    from ..render import render
+    from diffphong.render import render
 
     render(scene)  # sizes the capacities outside the transformation
     return eqx.filter_jit(eqx.filter_grad(lambda s: jnp.sum(render(s))))
@@ -164,7 +133,7 @@ def _version(module: str) -> str:
 
 
 def _memory_kept() -> bool:
-    from .. import memory
+    from diffphong import memory
 
     return memory.kept()
 
@@ -241,11 +210,20 @@ class Table:
 def run_worker(spec: dict, timeout: float = 900.0) -> dict:
     """Runs one measurement in a fresh Python (bench/worker.py): cold compile times and the
     peak memory of exactly that case. Returns the worker's JSON, or {"error": ...}."""
+    from diffphong.environment import flag
+    from diffphong.memory import ENV, allocator_environment
+
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    if "keep_memory" in spec:  # read when the worker imports diffphong, so set it here
-        env["DIFFPHONG_KEEP_MEMORY"] = "1" if spec["keep_memory"] else "0"
+    # glibc reads its allocator settings when the worker starts: kept memory (the bench's
+    # setting, or the spec's) is set through them, a user's default by leaving them out
+    keep = spec.get("keep_memory", flag(ENV, False))
+    for name, value in allocator_environment().items():
+        if keep:
+            env[name] = value
+        else:
+            env.pop(name, None)
     try:
-        proc = subprocess.run([sys.executable, "-m", "diffphong.bench.worker", json.dumps(spec)],
+        proc = subprocess.run([sys.executable, "-m", "diffphong_apps.bench.worker", json.dumps(spec)],
                               capture_output=True, text=True, timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}

@@ -1,7 +1,7 @@
 """Fitting benchmark: a 256x256 sphere with 11 free numbers (diffuse and specular triples,
 shininess, k, light position), noise-free target, start 30-50% away.
 
-    python -m fitting.bench [--size 256] [--solver lm] [--x64] [--repeats 5]
+    python -m diffphong_apps.bench.fit_problems [--size 256] [--solver lm] [--x64] [--repeats 5]
 
 prints one JSON object: compile seconds (first fit), the warm fits' solve seconds, the seconds
 until every free number is first within 1e-4 relative error (from the per-step history of
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 
 import numpy as np
@@ -22,20 +21,9 @@ FREE = "diffuse,specular,shininess,attenuation_k,light_position"
 
 
 def _scene(folder: str, size: int):
-    from data_synth.meshes import icosphere
-    from diffphong.mesh import save_obj
-    from diffphong.scene import scene_from_dict
+    from data_synth.catalogue import fitting_bench_scene, load_with_mesh, sphere_mesh
 
-    save_obj(os.path.join(folder, "sphere.obj"), *icosphere(4))
-    data = {"image": {"width": size, "height": size, "background": [0.05, 0.1, 0.15]},
-            "camera": {"eye": [0.0, 0.3, 3.5], "target": [0.0, 0.0, 0.0], "fov_y_deg": 40.0,
-                       "near": 0.1, "far": 10.0},
-            "ambient_light": 0.2, "attenuation_k": 1.0,
-            "lights": [{"position": [2.0, 2.0, 3.0], "intensity": 4.0}],
-            "objects": [{"mesh": "sphere.obj",
-                         "material": {"ambient": 0.1, "diffuse": [0.7, 0.5, 0.3],
-                                      "specular": [0.4, 0.35, 0.3], "shininess": 20.0}}]}
-    return scene_from_dict(data, os.path.join(folder, "scene.json"))
+    return load_with_mesh(fitting_bench_scene(size), *sphere_mesh(4)[:2], folder)
 
 
 def benchmark_problem(size: int = 256, noise: float = 0.0, seed: int = 0):

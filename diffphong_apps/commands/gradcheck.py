@@ -9,24 +9,7 @@ from __future__ import annotations
 
 import math
 
-from ..errors import DiffphongError
-
-
-def add_arguments(p):
-    p.add_argument("scene", help="scene file (JSON, see SCENE_FORMAT.md)")
-    p.add_argument("--params", help="comma-separated parameter names: full names such as "
-                   "objects[0].material.diffuse, last parts such as diffuse, eye, vertices, or "
-                   "groups such as camera, lights[1] (default: every leaf the image depends on)")
-    p.add_argument("--eps", type=float, default=1e-6,
-                   help="relative finite-difference step (default 1e-6)")
-    p.add_argument("--tol", type=float, default=1e-4, help="relative tolerance (default 1e-4)")
-    p.add_argument("--atol", type=float, default=1e-7,
-                   help="absolute tolerance on the derivative of the loss (default 1e-7)")
-    p.add_argument("--mode", choices=("both", "reverse", "forward"), default="both",
-                   help="autodiff to check: jax.grad (reverse), jax.jvp (forward) or both")
-    p.add_argument("--max-elements", type=int, default=6,
-                   help="elements checked per large leaf such as vertices (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random pixel weights")
+from diffphong.errors import DiffphongError
 
 
 def run(args) -> int:
@@ -38,8 +21,8 @@ def run(args) -> int:
             raise DiffphongError(f"--{name}: {value:g} must be a "
                                  f"{'positive' if name == 'eps' else 'non-negative'} number")
     jax.config.update("jax_enable_x64", True)  # before loading: the scene's leaves are float64
-    from ..gradcheck import gradcheck
-    from ..scene import load_scene
+    from diffphong.gradcheck import gradcheck
+    from diffphong.scene import load_scene
 
     scene = load_scene(args.scene)
     params = None

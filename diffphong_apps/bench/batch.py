@@ -8,7 +8,7 @@ preparation, i.e. rasterizing and padding, and the report are included; the medi
 `repeats` calls), and it times
 `fitting.fit` one problem after another over the first 64 problems (after its own warm-up),
 once before and once after the batches; the speedup is against the faster of the two loop
-runs. Run it as ``python -m fitting.bench_batch [--quick]``.
+runs. Run it as ``python -m diffphong_apps.bench.batch [--quick]``.
 """
 
 from __future__ import annotations
@@ -29,21 +29,10 @@ def _problems(count: int, folder: str, width: int = 32, height: int = 24):
     import equinox as eqx
     import jax.numpy as jnp
 
-    from data_synth.meshes import icosphere
-    from diffphong.mesh import save_obj
-    from diffphong.render import render
-    from diffphong.scene import scene_from_dict
+    from data_synth.catalogue import batch_bench_scene, load_with_mesh, sphere_mesh
+    from diffphong import render
 
-    vertices, faces = icosphere(2)[:2]
-    mesh_path = os.path.join(folder, "sphere.obj")
-    save_obj(mesh_path, vertices, faces)
-    base = scene_from_dict({
-        "image": {"width": width, "height": height, "background": [0.05, 0.05, 0.1]},
-        "camera": {"eye": [0, 0.3, 3.2], "target": [0, 0, 0], "fov_y_deg": 40.0},
-        "ambient_light": 0.2, "lights": [{"position": [2, 2, 3], "intensity": 2.0}],
-        "attenuation_k": 1.0,
-        "objects": [{"mesh": "sphere.obj", "material": {"ambient": 0.1}}]},
-        os.path.join(folder, "scene.json"))
+    base = load_with_mesh(batch_bench_scene(width, height), *sphere_mesh(2)[:2], folder)
     rng = np.random.default_rng(0)
     where = lambda s: (s.objects[0].material.diffuse, s.objects[0].material.specular,
                        s.objects[0].material.shininess)

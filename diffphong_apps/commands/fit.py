@@ -5,53 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
-from ..errors import DiffphongError
-
-EPILOG = """\
-MORE_TARGETS: each is either SCENE2.json=TARGET2.exr, another view or lighting setup of the
-same object with its own scene file (free parameters with the same name are shared by all
-scenes; their start values come from SCENE.json), or a plain image, another exposure of
-SCENE.json itself (same camera and lights) fitted jointly.
-
-NAMES: comma-separated ambient, diffuse, specular, shininess, attenuation_k, light_position,
-light_intensity, ambient_light (each: that parameter of every object or light), or one of
-them: objects[I].diffuse, lights[I].position, lights[I].intensity; camera.eye,
-camera.target, camera.fov_y_deg in soft raster mode.
-
-Writes FITTED.json (the fitted scene with a "fit" section: values, standard_errors, iterations,
-residual, wall_seconds, compile_seconds, solver, result, identifiability) and a PNG of
-target | fit | |fit - target| (scaled so that its largest value is white) side by side, one
-row per view. Progress (one line per solver step) goes to stderr. A fit that ends
-unidentifiable or at --max-steps is written with its result and a warning line; bad input or
-a non-finite solve is one error line, exit status 2, and no file is written or changed.
-"""
-
-
-def add_arguments(p):
-    import argparse
-
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.epilog = EPILOG
-    p.add_argument("scene", help="scene file with the start values (JSON, SCENE_FORMAT.md)")
-    p.add_argument("target", help="target image of SCENE (.exr/.hdr/.tif linear, .png/.jpg sRGB)")
-    p.add_argument("more", nargs="*", metavar="MORE_TARGETS",
-                   help="SCENE2.json=TARGET2.exr pairs or more images of SCENE (see below)")
-    p.add_argument("--free", required=True, metavar="NAMES", help="parameters to fit")
-    p.add_argument("-o", "--output", required=True, metavar="FITTED.json",
-                   help="fitted scene file to write")
-    p.add_argument("--solver", default="lm", choices=("lm", "gauss-newton", "dogleg", "bfgs"),
-                   help="optimistix solver (default lm: Levenberg-Marquardt)")
-    p.add_argument("--max-steps", type=int, default=100, metavar="N",
-                   help="solver steps at most (default 100)")
-    p.add_argument("--mask", metavar="MASK.png",
-                   help="fit only pixels where the mask is > 0.5 (white); applies to every view")
-    p.add_argument("--multistart", type=int, default=0, metavar="N",
-                   help="N more random starts over shininess and light positions (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of --multistart (default 0)")
-    p.add_argument("--preview", metavar="PATH.png",
-                   help="where to write the side-by-side PNG (default: FITTED.png)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-
+from diffphong.errors import DiffphongError
 
 def _views(args):
     """[(scene path, target path)] from the positional arguments."""
@@ -90,11 +44,11 @@ def preview_image(targets, fitted):
 def run(args) -> int:
     import numpy as np
 
-    from ..atomic import atomic_path
-    from ..images import read_image, write_image
-    from ..render import render
-    from ..scene import load_scene, save_scene
-    from ..validate import check_image
+    from diffphong.atomic import atomic_path
+    from diffphong.images import read_image, write_image
+    from diffphong.render import render
+    from diffphong.scene import load_scene, save_scene
+    from diffphong.validate import check_image
 
     preview = args.preview or os.path.splitext(args.output)[0] + ".png"
     if os.path.splitext(preview)[1].lower() != ".png":

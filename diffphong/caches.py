@@ -1,0 +1,88 @@
+"""Every cache and counter of diffphong and its fitter, in one place, and `clear_caches()`.
+
+What each holds, and its key:
+
+- `CAPACITIES`: the binning capacities that fit a scene structure (`jax.tree_util` structure
+  of the canonical scene) — the ones the last render, `rasterize` or `fitting.fit_batch` of
+  that structure ended with. A render of the same structure starts from them, so a value
+  change never re-counts or recompiles. Render and fit-batch share it.
+- `RESERVED`: per structure, the grown capacities `render.reserve_capacities` set for fits
+  that move the geometry under a trace (where capacities cannot grow).
+- `TRACE_COUNTS`: how many times each jitted entry point was traced (a trace is a
+  compilation): "render", "rasterize", "shade", the fitter's programs. For tests and the bench.
+- `PROGRAMS` / `PROGRAM_STATS`: the stored render programs this process has loaded
+  (`diffphong.programs`: key -> callable), and how many were stored, loaded or unusable.
+- `COMPILED`: the fitter's ahead-of-time compiled programs, keyed by (owner, structure and
+  shapes of the arguments): `fitting.fit`'s solver and report, `fitting.fit_batch`'s
+  sharded solver.
+- `LEAF_SLOTS`: per (parameter layout, scene structure), where the free leaves sit among a
+  scene's flat leaves (`fitting.fit_batch` writes its results into many scenes at once).
+- `COMPILE_SPANS`: (start, end) of every trace, lowering and backend compile JAX reported
+  since the fitter started listening (`fitting.fitter.listen_for_compiles`): a fit's
+  `compile_seconds` is their union over its run.
+
+Nothing else in diffphong or fitting keeps state between calls, apart from what JAX itself
+caches (its jit caches and, where enabled, its persistent compilation cache on disk).
+`enable_compile_cache()` turns that persistent cache on.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+
+__all__ = ["CAPACITIES", "COMPILED", "COMPILE_SPANS", "LEAF_SLOTS", "PROGRAMS", "PROGRAM_STATS",
+           "RESERVED", "TRACE_COUNTS", "clear_caches", "enable_compile_cache"]
+
+CAPACITIES: dict = {}
+RESERVED: dict = {}
+TRACE_COUNTS: Counter = Counter()
+PROGRAMS: dict = {}
+PROGRAM_STATS: Counter = Counter(stored=0, loaded=0, unusable=0)
+COMPILED: dict = {}
+LEAF_SLOTS: dict = {}
+COMPILE_SPANS: list = []
+COMPILE_LISTENING: list = []  # [True] once the fitter's listener is registered (it stays)
+
+
+def clear_caches(jax_caches: bool = False) -> None:
+    """Empties every cache and counter above, so that the next call of each entry point
+    counts, sizes and compiles (or loads) afresh, as in a new process.
+
+    With `jax_caches`, also `jax.clear_caches()`: JAX's in-memory jit caches of every
+    function in the process (not only diffphong's), which frees the compiled executables.
+    Files on disk (JAX's persistent cache, stored programs) are kept."""
+    for store in (CAPACITIES, RESERVED, PROGRAMS, COMPILED, LEAF_SLOTS, COMPILE_SPANS):
+        store.clear()
+    TRACE_COUNTS.clear()
+    for name in PROGRAM_STATS:
+        PROGRAM_STATS[name] = 0
+    if jax_caches:
+        import jax
+
+        jax.clear_caches()
+
+
+def default_cache_folder() -> str:
+    """`DIFFPHONG_CACHE_DIR`, else `~/.cache/diffphong/jax`."""
+    return os.environ.get("DIFFPHONG_CACHE_DIR",
+                          os.path.join(os.path.expanduser("~"), ".cache", "diffphong", "jax"))
+
+
+def enable_compile_cache(folder: str | None = None) -> bool:
+    """JAX's persistent compilation cache in `folder` (default `default_cache_folder()`)
+    and, beside it, stored render programs (`diffphong.programs`): a later process neither
+    recompiles nor retraces a render structure it has seen. Returns False, changing
+    nothing, where the folder cannot be made (a read-only home): diffphong then runs
+    without the cache rather than fail."""
+    import jax
+
+    folder = default_cache_folder() if folder is None else folder
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return False
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return True
