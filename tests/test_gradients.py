@@ -42,7 +42,7 @@ HARD = {"mode": "hard"}
 def _one_object(raster, shading, camera, lights, normals=False):
     if normals:  # a UV sphere whose file carries the exact sphere normals (a `normals` leaf)
         v, f = uv_sphere(5, 8)
-        meshes = {"sphere.obj": (v, f, v.copy())}
+        meshes = {"sphere.obj": (v, f, v.copy(), "v//vn")}  # corners reference their vn
     else:
         meshes = {"sphere.obj": icosphere(1)}
     scene = scene_dict([("sphere.obj", material())], width=32, height=24, camera=camera,
@@ -76,6 +76,9 @@ CASES = {
                                              "phong", orthographic_camera(), None),
 }
 FAST = "soft-phong-persp-1obj-2lights"
+#: the default run's full check (a hard float64 gradient compiles in a third of a soft one's
+#: time); FAST and the rest of the matrix run in the slow step
+HARD_FAST = "hard-phong-persp-1obj-1light-normals"
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +122,12 @@ def _check_case(name, scene_files, **kwargs):
     return scene, report
 
 
+def test_hard_all_leaves(x64, scene_files):
+    scene, report = _check_case(HARD_FAST, scene_files)
+    assert scene.objects[0].mesh.normals is not None
+    assert "objects.mesh.normals" in _kinds(report), sorted(_kinds(report))
+
+
 @pytest.mark.slow  # the soft float64 gradient of every leaf: ~60 s cold; in .ci/run's slow step
 def test_soft_all_leaves(x64, scene_files):
     scene, report = _check_case(FAST, scene_files)
@@ -160,7 +169,7 @@ def test_report_matches_hand_finite_difference(x64, scene_files):
 
 def test_checker_can_fail(x64, scene_files):
     """With zero tolerance no finite difference equals autodiff exactly: every row fails."""
-    scene = diffphong.load_scene(scene_files[FAST])
+    scene = diffphong.load_scene(scene_files[HARD_FAST])
     report = gradcheck(scene, params=["diffuse"], rtol=0.0, atol=0.0)
     assert not report.ok and len(report.failures) == 3
     assert "FAIL" in report.table()
@@ -180,7 +189,7 @@ def test_unknown_parameter(x64, scene_files):
 
 
 def test_command_line(x64, scene_files, capsys):
-    path = str(scene_files[FAST])
+    path = str(scene_files[HARD_FAST])
     assert cli_main(["--no-compile-cache", "gradcheck", path, "--params", "diffuse,eye"]) == 0
     out = capsys.readouterr().out
     assert "camera.eye" in out and "objects[0].material.diffuse" in out
@@ -194,7 +203,7 @@ def test_command_line(x64, scene_files, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [n for n in CASES if n != FAST])
+@pytest.mark.parametrize("name", [n for n in CASES if n not in (FAST, HARD_FAST)])
 def test_scene_matrix(x64, scene_files, name):
     scene, report = _check_case(name, scene_files)
     if scene.objects[0].mesh.normals is not None:
