@@ -15,11 +15,11 @@ from .images import read_image, write_image
 from .memory import keep_freed_memory
 from .raster import Capacities, Fragments
 from .render import rasterize, render, shade_fragments
-from .scene import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject, load_scene,
-                    save_scene, scene_from_dict, scene_to_dict)
+from .scene import (Attenuation, Camera, Light, Material, Mesh, Raster, Scene, SceneObject,
+                    load_scene, save_scene, scene_from_dict, scene_to_dict)
 
 __all__ = [
-    "Camera", "Capacities", "DiffphongError", "enable_compile_cache", "Fragments",
+    "Attenuation", "Camera", "Capacities", "DiffphongError", "enable_compile_cache", "Fragments",
     "GradcheckReport", "gradcheck",
     "keep_freed_memory", "Light", "Material", "Mesh", "Raster",
     "Scene", "SceneObject", "load_scene", "rasterize", "read_image", "render", "save_scene",

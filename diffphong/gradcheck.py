@@ -127,6 +127,10 @@ def scene_parameters(scene: Scene, *, all_leaves: bool = False) -> list[Paramete
            Parameter("ambient_light", lambda s: s.ambient_light)]
     if scene.attenuation_k is not None:
         out.append(Parameter("attenuation_k", lambda s: s.attenuation_k))
+    if scene.attenuation is not None:
+        for name in ("constant", "linear", "quadratic"):
+            out.append(Parameter(f"attenuation.{name}",
+                                 lambda s, n=name: getattr(s.attenuation, n)))
     for name in ("eye", "target", "up", "fov_y_deg", "ortho_height", "near", "far"):
         if all_leaves or not ((name == "fov_y_deg" and not persp) or (name == "ortho_height" and persp)):
             out.append(Parameter(f"camera.{name}", lambda s, n=name: getattr(s.camera, n)))
@@ -147,7 +151,10 @@ def scene_parameters(scene: Scene, *, all_leaves: bool = False) -> list[Paramete
 
 
 #: names of the fitter (SCENE_FORMAT.md) that are not a component of a leaf's name
-_ALIASES = {"light_position": "position", "light_intensity": "intensity", "vertices": "vertices"}
+_ALIASES = {"light_position": "position", "light_intensity": "intensity", "vertices": "vertices",
+            "attenuation_constant": "attenuation.constant",
+            "attenuation_linear": "attenuation.linear",
+            "attenuation_quadratic": "attenuation.quadratic"}
 
 
 def _matches(name: str, full: str) -> bool:
@@ -198,10 +205,14 @@ def _jvp(scene: Scene, tangent: Scene, mask: Array, image0: Array, loss) -> Arra
 
 
 def _selection(scene: Scene) -> np.ndarray:
-    """Per pixel, the sorted face ids of the selected candidates (-1 for none): (H, W, K)."""
+    """Per pixel, the sorted face ids of the selected candidates (-1 for none): (H, W, K), or
+    with supersampling n, those of the pixel's n x n samples one after the other:
+    (H, W, n n K), so that a pixel is masked where any of its samples changes."""
     frags = rasterize(scene)
-    ids = np.where(np.asarray(frags.valid), np.asarray(frags.face), -1)
-    return np.sort(ids, axis=-1)
+    ids = np.sort(np.where(np.asarray(frags.valid), np.asarray(frags.face), -1), axis=-1)
+    n, k = scene.raster.supersampling, ids.shape[-1]
+    return ids.reshape(scene.height, n, scene.width, n, k).transpose(0, 2, 1, 3, 4).reshape(
+        scene.height, scene.width, n * n * k)
 
 
 def _to_float64(scene: Scene) -> Scene:

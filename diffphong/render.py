@@ -47,8 +47,8 @@ def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple
     soft = scene.raster.mode == "soft"
     fragments, stats = rasterize_pieces(
         screen, pieces.view[..., 2], pieces.bary if caps.clip else None, pieces.face, ok,
-        width=scene.width,
-        height=scene.height, k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
+        width=scene.sample_width,
+        height=scene.sample_height, k=scene.raster.faces_per_pixel if soft else 1, soft=soft,
         perspective=cam.projection == "perspective", sigma=scene.raster.sigma, caps=caps)
     return fragments, stats._replace(crossing=crossing)
 
@@ -56,9 +56,21 @@ def _rasterize_impl(scene: Scene, geometry: Geometry, caps: Capacities) -> tuple
 def _shade_impl(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W 3"]:
     colours = shade(scene, geometry, fragments)
     if scene.raster.mode == "soft":
-        return blend_soft(fragments, colours, scene.background, scene.raster.sigma,
-                          scene.raster.gamma, scene.camera.near, scene.camera.far)
-    return blend_hard(fragments, colours, scene.background)
+        samples = blend_soft(fragments, colours, scene.background, scene.raster.sigma,
+                             scene.raster.gamma, scene.camera.near, scene.camera.far)
+    else:
+        samples = blend_hard(fragments, colours, scene.background)
+    return box_average(samples, scene.raster.supersampling)
+
+
+def box_average(samples: Float[Array, "nH nW 3"], n: int) -> Float[Array, "H W 3"]:
+    """The mean of each n x n block of samples: the pixels of a supersampled render (the
+    fragments are rasterized at n*width x n*height, so sample (n i + a, n j + b) lies at the
+    page's position (a, b) of pixel (i, j)). n = 1 returns the samples themselves."""
+    if n == 1:
+        return samples
+    height, width = samples.shape[0] // n, samples.shape[1] // n
+    return jnp.mean(samples.reshape(height, n, width, n, samples.shape[-1]), axis=(1, 3))
 
 
 def _render_impl(scene: Scene, caps: Capacities):
@@ -203,7 +215,7 @@ def _binning_needs(scene: Scene) -> RasterStats:
     failing that, by the retry."""
     cam = scene.camera
     soft = scene.raster.mode == "soft"
-    width, height, tile = scene.width, scene.height, tile_for(soft)
+    width, height, tile = scene.sample_width, scene.sample_height, tile_for(soft)
     ntx, nty = -(-width // tile), -(-height // tile)
     margin_px = (np.sqrt(float(scene.raster.sigma) * COVERAGE_LOGIT) if soft else 0.0) * height / 2
     aspect = width / height

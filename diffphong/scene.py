@@ -19,15 +19,17 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .errors import DiffphongError
-from .validate import (CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS, MATERIAL_KEYS,
-                       MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, OBJECT_KEYS,
-                       RASTER_KEYS, SCENE_KEYS, Fields, check_camera_geometry, short)
+from .validate import (ATTENUATION_KEYS, CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS,
+                       MATERIAL_KEYS, MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, MAX_SUPERSAMPLING,
+                       OBJECT_KEYS, RASTER_KEYS, SCENE_KEYS, Fields, check_camera_geometry, short)
 
 PROJECTIONS = ("perspective", "orthographic")
 SHADINGS = ("phong", "gouraud", "flat")
 RASTER_MODES = ("hard", "soft")
+SPECULAR_MODELS = ("phong", "blinn")
 FREE_NAMES = ("ambient", "diffuse", "specular", "shininess", "attenuation_k",
-              "light_position", "light_intensity", "ambient_light")
+              "light_position", "light_intensity", "ambient_light", "attenuation_constant",
+              "attenuation_linear", "attenuation_quadratic")
 
 
 class StaticArray:
@@ -58,11 +60,14 @@ def _float(x) -> Array:
 
 
 class Material(eqx.Module):
-    """Phong material: `ambient`, `diffuse`, `specular` reflectances (linear RGB) and `shininess`."""
+    """Phong material: `ambient`, `diffuse`, `specular` reflectances (linear RGB) and `shininess`.
+    `specular_model` picks the lobe ("phong": max(R.V, 0)^s, "blinn": max(N.H, 0)^s); it
+    changes the code, so it is static, and the default compiles the lecture's lobe alone."""
     ambient: Float[Array, "3"]
     diffuse: Float[Array, "3"]
     specular: Float[Array, "3"]
     shininess: Float[Array, ""]
+    specular_model: str = eqx.field(static=True, default="phong")
 
 
 class MeshPath(str):
@@ -122,15 +127,30 @@ class Camera(eqx.Module):
 
 class Raster(eqx.Module):
     """Rasterization settings: `sigma` and `gamma` are leaves (anneal them without recompiling);
-    the mode and the number of faces per pixel fix code and shapes, so they are static."""
+    the mode, the number of faces per pixel and `supersampling` (n x n samples a pixel) fix
+    code and shapes, so they are static."""
     sigma: Float[Array, ""]
     gamma: Float[Array, ""]
     mode: str = eqx.field(static=True, default="hard")
     faces_per_pixel: int = eqx.field(static=True, default=8)
+    supersampling: int = eqx.field(static=True, default=1)
+
+
+class Attenuation(eqx.Module):
+    """General distance attenuation: each light's term is divided by
+    `constant + linear * d + quadratic * d^2` (d in world units). All three are leaves, so a
+    scene that uses the general form fits any of them without recompiling; a scene without it
+    has `Scene.attenuation` None and compiles none of this."""
+    constant: Float[Array, ""]
+    linear: Float[Array, ""]
+    quadratic: Float[Array, ""]
 
 
 class Scene(eqx.Module):
-    """A whole scene as a pytree; see SCENE_FORMAT.md for the meaning of every field."""
+    """A whole scene as a pytree; see SCENE_FORMAT.md for the meaning of every field.
+    At most one of `attenuation_k` (the lecture's 1/(d + k)) and `attenuation` (the general
+    form) is set; `attenuation` comes last, with a default, so that code that builds a Scene
+    field by field needs no change."""
     background: Float[Array, "3"]
     camera: Camera
     ambient_light: Float[Array, "3"]
@@ -142,10 +162,20 @@ class Scene(eqx.Module):
     height: int = eqx.field(static=True, default=240)
     shading: str = eqx.field(static=True, default="phong")
     cull_backfaces: bool = eqx.field(static=True, default=True)
+    attenuation: Attenuation | None = None
 
     @property
     def num_faces(self) -> int:
         return sum(o.mesh.num_faces for o in self.objects)
+
+    @property
+    def sample_width(self) -> int:
+        """Columns of the sample grid that is rasterized: width times the supersampling."""
+        return self.width * self.raster.supersampling
+
+    @property
+    def sample_height(self) -> int:
+        return self.height * self.raster.supersampling
 
 
 # ----------------------------------------------------------------------------- loading
@@ -198,13 +228,21 @@ def scene_from_dict(data: dict[str, Any], path: str = "<scene>") -> Scene:
     ambient_light = f.triple(data.get("ambient_light", 0.0), "ambient_light", lo=0.0)
     lights = _lights_from_list(f, data.get("lights", []))
 
+    if "attenuation_k" in data and "attenuation" in data:
+        f.fail("attenuation", "given together with attenuation_k; attenuation_k is shorthand "
+               "for {\"constant\": k, \"linear\": 1}: give one of the two keys")
     k = data.get("attenuation_k", None)
     attenuation_k = None if k is None else _float(f.number(k, "attenuation_k", lo=0.0))
+    attenuation = _attenuation_from_dict(f, data.get("attenuation", None))
     shading = f.choice(data.get("shading", "phong"), "shading", SHADINGS)
     cull = f.boolean(data.get("cull_backfaces", True), "cull_backfaces")
     raster = _raster_from_dict(f, f.obj(data.get("raster", {}), "raster"))
 
     objects_data = data["objects"]
+    if raster.supersampling * max(width, height) > MAX_IMAGE_SIDE:
+        f.fail("raster.supersampling", f"{raster.supersampling} makes a sample grid of "
+               f"{raster.supersampling * width}x{raster.supersampling * height}; its sides must "
+               f"not exceed {MAX_IMAGE_SIDE}")
     if not isinstance(objects_data, list) or not objects_data:
         f.fail("objects", f"expected a non-empty list of objects, got {short(objects_data)}")
     base = os.path.dirname(os.path.abspath(path)) if path != "<scene>" else os.getcwd()
@@ -213,7 +251,23 @@ def scene_from_dict(data: dict[str, Any], path: str = "<scene>") -> Scene:
     return Scene(background=_float(background), camera=camera, ambient_light=_float(ambient_light),
                  lights=lights, attenuation_k=attenuation_k, raster=raster,
                  objects=objects, width=width, height=height, shading=shading,
-                 cull_backfaces=cull)
+                 cull_backfaces=cull, attenuation=attenuation)
+
+
+def _attenuation_from_dict(f: Fields, att) -> Attenuation | None:
+    """The general attenuation section (null: none). Absent coefficients are 0; all 0 would
+    divide every light by 0."""
+    if att is None:
+        return None
+    f.obj(att, "attenuation")
+    f.known_keys(att, "attenuation", ATTENUATION_KEYS)
+    values = {key: f.number(att.get(key, 0.0), f"attenuation.{key}", lo=0.0)
+              for key in ATTENUATION_KEYS}
+    if not any(v > 0 for v in values.values()):
+        f.fail("attenuation", f"{short(att)}: constant, linear and quadratic are all 0 (or "
+               "absent); at least one must be > 0 (e.g. {\"quadratic\": 1}, the inverse square "
+               "law)")
+    return Attenuation(**{key: _float(v) for key, v in values.items()})
 
 
 def _lights_from_list(f: Fields, lights_data) -> tuple[Light, ...]:
@@ -239,7 +293,10 @@ def _raster_from_dict(f: Fields, raster: dict) -> Raster:
     gamma = f.number(raster.get("gamma", 1e-4), "raster.gamma", lo=0.0, lo_open=True)
     fpp = f.integer(raster.get("faces_per_pixel", 8), "raster.faces_per_pixel", lo=1,
                     hi=MAX_FACES_PER_PIXEL)
-    return Raster(sigma=_float(sigma), gamma=_float(gamma), mode=mode, faces_per_pixel=fpp)
+    n = f.integer(raster.get("supersampling", 1), "raster.supersampling", lo=1,
+                  hi=MAX_SUPERSAMPLING)
+    return Raster(sigma=_float(sigma), gamma=_float(gamma), mode=mode, faces_per_pixel=fpp,
+                  supersampling=n)
 
 
 def _camera_from_dict(f: Fields, cam: dict) -> Camera:
@@ -287,7 +344,9 @@ def _object_from_dict(f: Fields, obj: dict, field: str, base: str) -> SceneObjec
         diffuse=_float(f.triple(mat.get("diffuse", 0.0), f"{field}.material.diffuse", lo=0.0)),
         specular=_float(f.triple(mat.get("specular", 0.0), f"{field}.material.specular", lo=0.0)),
         shininess=_float(f.number(mat.get("shininess", 1.0), f"{field}.material.shininess",
-                                  lo=0.0, lo_open=True)))
+                                  lo=0.0, lo_open=True)),
+        specular_model=f.choice(mat.get("specular_model", "phong"),
+                                f"{field}.material.specular_model", SPECULAR_MODELS))
     try:
         data = load_mesh(full)
     except DiffphongError as exc:
@@ -319,11 +378,17 @@ def scene_to_dict(scene: Scene, folder: str | None = None) -> dict[str, Any]:
         if folder is not None and mesh_path:
             mesh_path = os.path.relpath(mesh_path, os.path.abspath(folder))
         m = obj.material
-        objects.append({"mesh": mesh_path,
-                        "material": {"ambient": _list(m.ambient), "diffuse": _list(m.diffuse),
-                                     "specular": _list(m.specular),
-                                     "shininess": _list(m.shininess)}})
-    return {
+        material = {"ambient": _list(m.ambient), "diffuse": _list(m.diffuse),
+                    "specular": _list(m.specular), "shininess": _list(m.shininess)}
+        if m.specular_model != "phong":  # the extensions' keys only where they are used
+            material["specular_model"] = m.specular_model
+        objects.append({"mesh": mesh_path, "material": material})
+    raster = {"mode": scene.raster.mode, "sigma": _list(scene.raster.sigma),
+              "gamma": _list(scene.raster.gamma),
+              "faces_per_pixel": scene.raster.faces_per_pixel}
+    if scene.raster.supersampling != 1:
+        raster["supersampling"] = scene.raster.supersampling
+    data = {
         "image": {"width": scene.width, "height": scene.height,
                   "background": _list(scene.background)},
         "camera": camera,
@@ -333,11 +398,15 @@ def scene_to_dict(scene: Scene, folder: str | None = None) -> dict[str, Any]:
         "attenuation_k": None if scene.attenuation_k is None else _list(scene.attenuation_k),
         "shading": scene.shading,
         "cull_backfaces": scene.cull_backfaces,
-        "raster": {"mode": scene.raster.mode, "sigma": _list(scene.raster.sigma),
-                   "gamma": _list(scene.raster.gamma),
-                   "faces_per_pixel": scene.raster.faces_per_pixel},
+        "raster": raster,
         "objects": objects,
     }
+    if scene.attenuation is not None:  # the general form replaces the shorthand
+        a = scene.attenuation
+        del data["attenuation_k"]
+        data["attenuation"] = {"constant": _list(a.constant), "linear": _list(a.linear),
+                               "quadratic": _list(a.quadratic)}
+    return data
 
 
 def save_scene(scene: Scene, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> None:

@@ -1,5 +1,10 @@
 """The Phong model with distance attenuation, and the flat / Gouraud / per-pixel modes.
 
+The extensions of SCENE_FORMAT.md ("Beyond the lecture's model") are static switches here:
+the general attenuation `c + l d + q d^2` only where `scene.attenuation` is set, the Blinn lobe
+only for materials whose `specular_model` is "blinn"; a scene without them traces exactly the
+lecture's model.
+
 All inputs are world space. Everything here is differentiable in the material, the lights,
 k, the ambient light, the camera and the vertices.
 """
@@ -71,6 +76,34 @@ def _material_arrays(scene: Scene, object_index: Array):
     return stack("ambient"), stack("diffuse"), stack("specular"), stack("shininess")
 
 
+def _specular_base(scene: Scene, normals: Array, l_dir: Array, n_dot_l: Array,
+                   view_dirs: Array, object_index: Array) -> Array:
+    """The base of the specular power (..., 1): R.V (Phong) or N.H (Blinn) by each object's
+    `specular_model`. Only the lobes that some object uses are traced."""
+    models = [o.material.specular_model for o in scene.objects]
+    if "blinn" in models:
+        half = safe_normalize(l_dir + view_dirs)  # 0 (so no highlight) where L = -V
+        n_dot_h = jnp.sum(normals * half, -1, keepdims=True)
+        if "phong" not in models:
+            return n_dot_h
+    r = 2.0 * n_dot_l * normals - l_dir
+    r_dot_v = jnp.sum(r * view_dirs, -1, keepdims=True)
+    if "blinn" not in models:
+        return r_dot_v
+    blinn = jnp.asarray(np.array([m == "blinn" for m in models]))[object_index]
+    return jnp.where(blinn[..., None], n_dot_h, r_dot_v)
+
+
+def _attenuated(scene: Scene, term: Array, d: Array) -> Array:
+    """term divided by the scene's attenuation at distance d (none: term as it is)."""
+    if scene.attenuation is not None:
+        a = scene.attenuation
+        return term / jnp.maximum(a.constant + d * (a.linear + d * a.quadratic), MIN_DISTANCE)
+    if scene.attenuation_k is not None:
+        return term / jnp.maximum(d + scene.attenuation_k, MIN_DISTANCE)
+    return term
+
+
 def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_index: Array) -> Array:
     """The attenuated Phong model of SCENE_FORMAT.md at points (..., 3) with unit normals and V."""
     ambient, diffuse, specular, shininess = _material_arrays(scene, object_index)
@@ -80,15 +113,12 @@ def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_
         d = safe_norm(to_light, keepdims=True)
         l_dir = safe_normalize(to_light)
         n_dot_l = jnp.sum(normals * l_dir, -1, keepdims=True)
-        r = 2.0 * n_dot_l * normals - l_dir
-        r_dot_v = jnp.sum(r * view_dirs, -1, keepdims=True)
+        base = _specular_base(scene, normals, l_dir, n_dot_l, view_dirs, object_index)
         lit = n_dot_l > 0
         term = light.intensity * diffuse * jnp.maximum(n_dot_l, 0.0)
-        spec = light.intensity * specular * safe_pow(r_dot_v, shininess[..., None])
+        spec = light.intensity * specular * safe_pow(base, shininess[..., None])
         term = term + jnp.where(lit, spec, 0.0)
-        if scene.attenuation_k is not None:
-            term = term / jnp.maximum(d + scene.attenuation_k, MIN_DISTANCE)
-        colour = colour + term
+        colour = colour + _attenuated(scene, term, d)
     return colour
 
 

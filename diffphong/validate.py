@@ -20,21 +20,24 @@ from .errors import DiffphongError
 MAX_IMAGE_SIDE = 16384
 #: Largest `raster.faces_per_pixel` accepted: memory grows with it per pixel.
 MAX_FACES_PER_PIXEL = 128
+#: Largest `raster.supersampling` accepted: memory and time grow with its square.
+MAX_SUPERSAMPLING = 16
 #: Largest magnitude of any number of a scene. Beyond it squares and cross products of
 #: positions overflow float32 (3.4e38), so a render could not stay finite.
 MAX_MAGNITUDE = 1e15
 
 #: Keys of SCENE_FORMAT.md, per section; anything else is warned about.
-SCENE_KEYS = ("image", "camera", "ambient_light", "lights", "attenuation_k", "shading",
-              "cull_backfaces", "raster", "objects")
+SCENE_KEYS = ("image", "camera", "ambient_light", "lights", "attenuation_k", "attenuation",
+              "shading", "cull_backfaces", "raster", "objects")
 #: Top-level sections that tools of this project add (`save_scene(..., extra=...)`).
 EXTENSION_SECTIONS = ("fit", "synth", "ground_truth", "metadata", "comment", "description")
 IMAGE_KEYS = ("width", "height", "background")
 CAMERA_KEYS = ("eye", "target", "up", "projection", "fov_y_deg", "ortho_height", "near", "far")
 LIGHT_KEYS = ("position", "intensity")
-RASTER_KEYS = ("mode", "sigma", "gamma", "faces_per_pixel")
+RASTER_KEYS = ("mode", "sigma", "gamma", "faces_per_pixel", "supersampling")
 OBJECT_KEYS = ("mesh", "material", "name")
-MATERIAL_KEYS = ("ambient", "diffuse", "specular", "shininess")
+MATERIAL_KEYS = ("ambient", "diffuse", "specular", "shininess", "specular_model")
+ATTENUATION_KEYS = ("constant", "linear", "quadratic")
 
 
 def short(value) -> str:

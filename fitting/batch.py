@@ -159,13 +159,15 @@ def _padded_view(view: View, s: Shapes) -> View:
                              "would rasterize in every step); fit it with fitting.fit")
     g, f = view.geometry, view.fragments
     h, w, k = s.height, s.width, f.face.shape[-1]
+    n = f.face.shape[-3] // view.target.shape[-3]  # supersampling: n x n fragments a pixel
     geometry = Geometry(vertices=_pad(g.vertices, (s.vertices, 3)),
                         vertex_normals=_pad(g.vertex_normals, (s.vertices, 3)),
                         faces=_pad(g.faces, (s.faces, 3)), face_object=_pad(g.face_object, (s.faces,)),
                         vertex_object=_pad(g.vertex_object, (s.vertices,)))
-    fragments = Fragments(face=_pad(f.face, (h, w, k)), bary=_pad(f.bary, (h, w, k, 3)),
-                          depth=_pad(f.depth, (h, w, k), 1.0), dist2=_pad(f.dist2, (h, w, k)),
-                          valid=_pad(f.valid, (h, w, k), False))
+    fh, fw = n * h, n * w
+    fragments = Fragments(face=_pad(f.face, (fh, fw, k)), bary=_pad(f.bary, (fh, fw, k, 3)),
+                          depth=_pad(f.depth, (fh, fw, k), 1.0), dist2=_pad(f.dist2, (fh, fw, k)),
+                          valid=_pad(f.valid, (fh, fw, k), False))
     return View(target=_pad(view.target, (h, w, 3)), sqrt_weight=_pad(view.sqrt_weight, (h, w, 3)),
                 background=np.asarray(view.background), geometry=geometry, fragments=fragments,
                 kind="image")
@@ -330,7 +332,8 @@ def _batchable(scenes: Sequence[Scene], layout: Layout) -> bool:
     """Whether every problem caches per-pixel points (hard mode, per-pixel Phong, camera
     fixed): then preparation is batched per group of problems of one structure."""
     return not any(u.kind == "camera" for u in layout.units) and all(
-        s.raster.mode == "hard" and s.shading == "phong" for s in scenes)
+        s.raster.mode == "hard" and s.shading == "phong" and s.raster.supersampling == 1
+        for s in scenes)
 
 
 def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | None) -> tuple:

@@ -218,7 +218,10 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
                               jnp.zeros((), dtype), kind="raster"))
             continue
         fragments = rasterize(scene)
-        if scene.raster.mode == "hard" and scene.shading == "phong":
+        # a supersampled pixel is a mean of samples (some of them background): the image view
+        # shades and averages them (`_shade_impl`)
+        if scene.raster.mode == "hard" and scene.shading == "phong" \
+                and scene.raster.supersampling == 1:
             views.append(_pixel_view(scene, fragments, target, sqrt_w))
         else:
             views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),

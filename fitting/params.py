@@ -10,6 +10,12 @@ parameter shared by all of them; its start is taken from the first scene.
 The solver sees one flat vector `theta`. Positive quantities (coefficients, shininess, k,
 intensities, ambient light, field of view) are stored as their logarithm, so no step can
 leave the valid range; positions are stored as they are.
+
+Attenuation: `attenuation_constant`, `attenuation_linear`, `attenuation_quadratic` are the
+coefficients of a scene's general `attenuation` section, and `attenuation_k` is the constant
+term (SCENE_FORMAT.md, "Fit names"): the shorthand's k, or the general form's constant. A
+coefficient of the general form that starts at 0 is refused: its logarithm could never leave
+0 (the term is then absent from the model, with no gradient to bring it back).
 """
 
 from __future__ import annotations
@@ -28,8 +34,9 @@ from diffphong.scene import Scene
 MATERIAL_NAMES = ("ambient", "diffuse", "specular", "shininess")
 LIGHT_NAMES = {"light_position": "position", "light_intensity": "intensity"}
 SCENE_NAMES = ("attenuation_k", "ambient_light")
+ATTENUATION_NAMES = ("attenuation_constant", "attenuation_linear", "attenuation_quadratic")
 CAMERA_NAMES = ("eye", "target", "fov_y_deg")
-GROUP_NAMES = MATERIAL_NAMES + tuple(LIGHT_NAMES) + SCENE_NAMES
+GROUP_NAMES = MATERIAL_NAMES + tuple(LIGHT_NAMES) + SCENE_NAMES + ATTENUATION_NAMES
 #: coefficients the image is linear in (for fixed exponent, k and lights)
 LINEAR_FIELDS = ("ambient", "diffuse", "specular")
 #: smallest start value of a positive parameter (its logarithm must be finite)
@@ -46,7 +53,7 @@ class Unit(NamedTuple):
     theta holds its logarithm, `field` the kind of quantity ("diffuse", "position", ...)."""
     key: str
     group: str
-    kind: str        # "object", "light", "scene" or "camera"
+    kind: str        # "object", "light", "scene", "attenuation" or "camera"
     index: int       # object or light index (-1 for scene and camera leaves)
     field: str
     shape: tuple
@@ -82,7 +89,29 @@ def accessor(unit: Unit) -> Callable[[Scene], object]:
         return lambda s: getattr(s.lights[unit.index], unit.field)
     if unit.kind == "camera":
         return lambda s: getattr(s.camera, unit.field)
+    if unit.kind == "attenuation":  # field "attenuation_linear" is Attenuation.linear
+        return lambda s: getattr(s.attenuation, unit.field[len("attenuation_"):])
     return lambda s: getattr(s, unit.field)
+
+
+def _attenuation_units(name: str, scene: Scene) -> list[tuple[str, int, str]]:
+    """The leaf that an attenuation name means: the shorthand's k or a coefficient of the
+    general form (SCENE_FORMAT.md: attenuation_k is the constant term)."""
+    constant = name in ("attenuation_k", "attenuation_constant")
+    if scene.attenuation is not None:
+        return [("attenuation", -1, "attenuation_constant" if constant else name)]
+    if scene.attenuation_k is None:
+        raise DiffphongError(f"free parameters: {name}: the scene has no attenuation "
+                             "(attenuation_k is null and there is no attenuation section); give "
+                             "attenuation_k a number, or write \"attenuation\": {\"constant\": c, "
+                             "\"linear\": l, \"quadratic\": q} with a positive start value for it")
+    if constant:
+        return [("scene", -1, "attenuation_k")]
+    raise DiffphongError(f"free parameters: {name}: the scene's attenuation_k is shorthand for "
+                         "{\"constant\": k, \"linear\": 1}, whose linear term is fixed at 1 and "
+                         "which has no quadratic term; to fit it, write the general form "
+                         "\"attenuation\": {\"constant\": k, \"linear\": 1, \"quadratic\": q} "
+                         "with a positive start value for it, instead of attenuation_k")
 
 
 def _split(free) -> list[str]:
@@ -105,6 +134,8 @@ def _units_of(name: str, scene: Scene) -> list[tuple[str, int, str]]:
         if n_light == 0:
             raise DiffphongError(f"free parameters: {name}: the scene has no lights")
         return [("light", i, LIGHT_NAMES[name]) for i in range(n_light)]
+    if name == "attenuation_k" or name in ATTENUATION_NAMES:
+        return _attenuation_units(name, scene)
     if name in SCENE_NAMES:
         return [("scene", -1, name)]
     m = _OBJECT.match(name)
@@ -164,10 +195,13 @@ def make_layout(free: str | Sequence[str], scenes: Sequence[Scene]) -> Layout:
             if key in seen:
                 raise DiffphongError(f"free parameters: {key} is named twice (via {name})")
             seen.add(key)
-            if field == "attenuation_k" and any(s.attenuation_k is None for s in scenes):
-                raise DiffphongError("free parameters: attenuation_k is null in the scene (no "
-                                     "attenuation); give it a number to fit it")
             leaf = np.asarray(accessor(Unit(key, name, kind, index, field, (), 0, False))(scenes[0]))
+            if kind == "attenuation" and not np.all(leaf > 0):
+                raise DiffphongError(
+                    f"free parameters: {name}: {key} starts at {float(leaf):g} in the scene; it "
+                    "is fitted as its logarithm (it must stay > 0), which cannot leave 0: give it "
+                    "a positive start value in the scene's attenuation section (e.g. 0.01), or "
+                    "leave it out of the free names to keep the term absent")
             unit = Unit(key, name, kind, index, field, tuple(leaf.shape), offset,
                         field not in ("position", "eye", "target"))
             units.append(unit)

@@ -31,6 +31,8 @@ UNIDENTIFIABLE = "unidentifiable"
 #: default relative-sensitivity threshold (see the module doc)
 TOLERANCE = 1e-3
 _MEMBER = 0.2
+#: the coefficients of the general attenuation (params.ATTENUATION_NAMES)
+_ATTENUATION = {"attenuation_constant", "attenuation_linear", "attenuation_quadratic"}
 
 
 def _length_scale(problem: Problem, layout: Layout, theta) -> np.ndarray:
@@ -45,6 +47,15 @@ def _length_scale(problem: Problem, layout: Layout, theta) -> np.ndarray:
 def _words(keys: list[str], labels: list[str], layout: Layout) -> str:
     fields = {layout.units[[u.key for u in layout.units].index(k)].field for k in keys}
     names = " and ".join(labels) if len(labels) <= 2 else ", ".join(labels)
+    if fields & _ATTENUATION and "intensity" in fields:
+        return (f"{names}: a light's term is I / (c + l d + q d^2), so scaling the light's "
+                "intensity and the free attenuation coefficients by one factor leaves the images "
+                "unchanged (a lone quadratic term against a free intensity is the one number "
+                "I / q, not two); fix the intensity or one of the coefficients")
+    if fields & _ATTENUATION:
+        return (f"{names}: over the distances from the light to the lit surface, the terms of "
+                "c + l d + q d^2 change almost alike (d varies little across the surface), so "
+                "they cannot be told apart; fix all but one of them")
     if "attenuation_k" in fields:
         return (f"{names}: the light is far from the surface compared with attenuation_k, so "
                 "1/(d + k) is almost the same at every pixel and k cannot be told apart from "

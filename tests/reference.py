@@ -8,6 +8,12 @@ slow by design: every pixel tests every face.
   window [near, far] and back-face culling applied per hit, nearest hit wins.
 - ``render_soft``: SoftRas aggregation over every (near/far-clipped) triangle piece.
 
+The page's "Beyond the lecture's model" extensions, from its text: the general attenuation
+divisor ``c + l d + q d^2`` (``attenuation_k`` standing for c = k, l = 1), the Blinn lobe
+``max(N.H, 0)^s`` with ``H = normalize(L + V)``, and supersampling: every pixel the mean of
+n x n samples at ``x_ndc = 2 (j + (b + 0.5)/n) / width - 1``,
+``y_ndc = 1 - 2 (i + (a + 0.5)/n) / height`` (both modes, each sample as a pixel centre is).
+
 Frames: "world" is the scene's frame; "view" has x along r, y along u, looking along -z;
 "screen" is NDC with x multiplied by the aspect ratio (a pixel is 2/height wide both ways).
 """
@@ -134,18 +140,21 @@ class Camera:
             scale = self.half_height
         return view[..., :2] / scale
 
-    def pixel_centres(self) -> np.ndarray:
-        """Screen-space pixel centres, (H, W, 2), row 0 at the top."""
-        j = np.arange(self.width)
-        i = np.arange(self.height)
-        x = (2 * (j + 0.5) / self.width - 1) * self.aspect
-        y = 1 - 2 * (i + 0.5) / self.height
-        return np.stack(np.broadcast_arrays(x[None, :], y[:, None]), -1)
+    def pixel_centres(self, n: int = 1) -> np.ndarray:
+        """Screen-space sample positions, (H, W, n*n, 2), row 0 at the top: sample (a, b) of
+        pixel (i, j) at x_ndc = 2 (j + (b + 0.5)/n) / width - 1,
+        y_ndc = 1 - 2 (i + (a + 0.5)/n) / height; n = 1 gives the pixel centres."""
+        i, j, a, b = np.meshgrid(np.arange(self.height), np.arange(self.width), np.arange(n),
+                                 np.arange(n), indexing="ij")
+        x = (2 * (j + (b + 0.5) / n) / self.width - 1) * self.aspect
+        y = 1 - 2 * (i + (a + 0.5) / n) / self.height
+        return np.stack([x, y], -1).reshape(self.height, self.width, n * n, 2)
 
-    def rays(self) -> tuple[np.ndarray, np.ndarray]:
-        """World-space ray origins and directions (H*W, 3); a direction's f-part is 1, so
-        the ray parameter t of a hit is its depth."""
-        screen = self.pixel_centres().reshape(-1, 2)
+    def rays(self, n: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """World-space ray origins and directions (H*W*n*n, 3), pixel by pixel, through the
+        samples of ``pixel_centres(n)``; a direction's f-part is 1, so the ray parameter t of a
+        hit is its depth."""
+        screen = self.pixel_centres(n).reshape(-1, 2)
         if self.perspective:
             sx, sy = screen[:, :1] * self.tan_half_fov, screen[:, 1:] * self.tan_half_fov
             directions = sx * self.right + sy * self.up + self.forward
@@ -183,7 +192,7 @@ class Scene:
     ambient_light: np.ndarray
     light_positions: np.ndarray  # (L, 3)
     light_intensities: np.ndarray  # (L, 3)
-    attenuation_k: float | None
+    attenuation: tuple[float, float, float] | None  # (c, l, q): divisor c + l d + q d^2
     shading: str
     cull_backfaces: bool
     triangles: np.ndarray  # (F, 3 corners, 3) world
@@ -192,6 +201,8 @@ class Scene:
     diffuse: np.ndarray  # (F, 3)
     specular: np.ndarray  # (F, 3)
     shininess: np.ndarray  # (F,)
+    blinn: np.ndarray  # (F,) bool: the face's material has specular_model "blinn"
+    supersampling: int
     sigma: float
     gamma: float
     faces_per_pixel: int
@@ -200,7 +211,7 @@ class Scene:
 def parse_scene(scene: dict, base_dir) -> Scene:
     image = scene["image"]
     triangles, normals, materials = [], [], {"ambient": [], "diffuse": [], "specular": [],
-                                             "shininess": []}
+                                             "shininess": [], "blinn": []}
     for obj in scene["objects"]:
         vertices, faces, file_normals = load_obj(Path(base_dir) / obj["mesh"])
         triangles.append(vertices[faces])
@@ -209,21 +220,34 @@ def parse_scene(scene: dict, base_dir) -> Scene:
         for name in ("ambient", "diffuse", "specular"):
             materials[name].append(np.tile(triple(material[name]), (len(faces), 1)))
         materials["shininess"].append(np.full(len(faces), float(material["shininess"])))
+        model = material.get("specular_model", "phong")
+        if model not in ("phong", "blinn"):
+            raise ValueError(f"unknown specular_model {model!r}")
+        materials["blinn"].append(np.full(len(faces), model == "blinn"))
     lights = scene.get("lights", [])
     raster = scene.get("raster", {})
     k = scene.get("attenuation_k", None)
+    general = scene.get("attenuation", None)
+    if k is not None and general is not None:
+        raise ValueError("attenuation_k and attenuation together")
+    if general is not None:
+        attenuation = tuple(float(general.get(key, 0.0))
+                            for key in ("constant", "linear", "quadratic"))
+    else:
+        attenuation = None if k is None else (float(k), 1.0, 0.0)
     return Scene(
         camera=parse_camera(scene["camera"], image),
         background=triple(image.get("background", 0.0)),
         ambient_light=triple(scene.get("ambient_light", 0.0)),
         light_positions=np.asarray([l["position"] for l in lights], np.float64).reshape(-1, 3),
         light_intensities=np.asarray([triple(l["intensity"]) for l in lights]).reshape(-1, 3),
-        attenuation_k=None if k is None else float(k),
+        attenuation=attenuation,
         shading=scene.get("shading", "phong"),
         cull_backfaces=bool(scene.get("cull_backfaces", True)),
         triangles=np.concatenate(triangles),
         normals=np.concatenate(normals),
         **{name: np.concatenate(values) for name, values in materials.items()},
+        supersampling=int(raster.get("supersampling", 1)),
         sigma=float(raster.get("sigma", 1e-4)),
         gamma=float(raster.get("gamma", 1e-4)),
         faces_per_pixel=int(raster.get("faces_per_pixel", 8)),
@@ -249,9 +273,19 @@ def phong_model(scene: Scene, points, normals, face_ids) -> np.ndarray:
         n_dot_l = np.sum(normals * light_dirs, -1, keepdims=True)
         reflected = 2 * n_dot_l * normals - light_dirs
         r_dot_v = np.maximum(np.sum(reflected * view_dirs, -1, keepdims=True), 0.0)
+        half = light_dirs + view_dirs
+        length = np.linalg.norm(half, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            n_dot_h = np.maximum(np.sum(normals * half, -1, keepdims=True) / length, 0.0)
+        n_dot_h = np.where(length > 0, n_dot_h, 0.0)  # L = -V: no half vector, no highlight
+        base = np.where(scene.blinn[face_ids][:, None], n_dot_h, r_dot_v)
         diffuse = scene.diffuse[face_ids] * np.maximum(n_dot_l, 0.0)
-        spec = np.where(n_dot_l > 0, specular * r_dot_v**shininess, 0.0)
-        divisor = 1.0 if scene.attenuation_k is None else distance + scene.attenuation_k
+        spec = np.where(n_dot_l > 0, specular * base**shininess, 0.0)
+        if scene.attenuation is None:
+            divisor = 1.0
+        else:
+            c, l, q = scene.attenuation
+            divisor = c + l * distance + q * distance**2
         colour = colour + intensity * (diffuse + spec) / divisor
     return colour
 
@@ -317,12 +351,14 @@ def _intersect(origins, directions, triangles, near, far):
 
 
 def render_hard(scene_dict: dict, base_dir, chunk: int = 1024) -> np.ndarray:
-    """The scene ray-cast at pixel centres: (H, W, 3) float64."""
+    """The scene ray-cast at pixel centres (with supersampling n: at each pixel's n x n
+    samples, averaged): (H, W, 3) float64."""
     scene = parse_scene(scene_dict, base_dir)
     camera = scene.camera
+    n = scene.supersampling
     face_index = np.flatnonzero(drawn_faces(scene))
     triangles = scene.triangles[face_index]
-    origins, directions = camera.rays()
+    origins, directions = camera.rays(n)
     image = np.tile(scene.background, (len(origins), 1))
     for start in range(0, len(origins), chunk):
         rows = slice(start, start + chunk)
@@ -331,7 +367,7 @@ def render_hard(scene_dict: dict, base_dir, chunk: int = 1024) -> np.ndarray:
         found = nearest >= 0
         if found.any():
             image[rows][found] = shade(scene, face_index[nearest[found]], barycentrics[found])
-    return image.reshape(camera.height, camera.width, 3)
+    return image.reshape(camera.height, camera.width, n * n, 3).mean(axis=2)
 
 
 # --------------------------------------------------------------------------- soft mode
@@ -414,12 +450,14 @@ def render_soft(scene_dict: dict, base_dir, chunk: int = 256, return_ties: bool 
     keep = area != 0  # a zero-area piece has no inside and no barycentrics
     screen, depths, area = screen[keep], depths[keep], area[keep]
     piece_barys, piece_faces = piece_barys[keep], piece_faces[keep]
-    pixels = camera.pixel_centres().reshape(-1, 2)
+    n = scene.supersampling
+    pixels = camera.pixel_centres(n).reshape(-1, 2)  # samples, pixel by pixel
     image = np.tile(scene.background, (len(pixels), 1))
     ties = np.zeros(len(pixels), dtype=bool)
-    shaped = lambda: ((image.reshape(camera.height, camera.width, 3),
-                       ties.reshape(camera.height, camera.width)) if return_ties
-                      else image.reshape(camera.height, camera.width, 3))
+    # a pixel is a tie where any of its samples is
+    shaped = lambda: ((image.reshape(camera.height, camera.width, n * n, 3).mean(2),
+                       ties.reshape(camera.height, camera.width, n * n).any(2)) if return_ties
+                      else image.reshape(camera.height, camera.width, n * n, 3).mean(2))
     if len(screen) == 0:
         return shaped()
     K, gamma = scene.faces_per_pixel, scene.gamma
