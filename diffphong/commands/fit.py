@@ -14,7 +14,8 @@ scenes; their start values come from SCENE.json), or a plain image, another expo
 SCENE.json itself (same camera and lights) fitted jointly.
 
 NAMES: comma-separated ambient, diffuse, specular, shininess, attenuation_k, light_position,
-light_intensity, ambient_light (each: that parameter of every object or light), or one of
+light_intensity, ambient_light, attenuation_constant, attenuation_linear,
+attenuation_quadratic (each: that parameter of every object or light), or one of
 them: objects[I].diffuse, lights[I].position, lights[I].intensity; camera.eye,
 camera.target, camera.fov_y_deg in soft raster mode.
 
