@@ -6,8 +6,7 @@ onto this model: diffuse = rho, intensity = I / pi, attenuation {"quadratic": 1}
 or ambient term, the same vertex normals (a PLY that both renderers read) and supersampling
 for the pixel filter. From a start 15-30% off, the fitter recovers the three reflectance
 numbers and the light position, on an icosphere and on a potato-shaped blob (its radius
-varies by +-30%), at 96x96 and 256x256
-(--quick: 96x96 only).
+varies by +-30%), at 96x96 and 256x256 (--quick: 96x96 only).
 
 What the model leaves out: shadows. On a smooth-shaded mesh Mitsuba's shadow rays see the
 flat faces, so the band along the terminator where a face turns from the light while its

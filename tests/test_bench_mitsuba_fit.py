@@ -1,5 +1,7 @@
 """Benchmark family mitsuba_fit: the quick run's tables show what was measured, our fitter's
-recovered values are within the reported error of the truth, Mitsuba's Adam loss decreases."""
+recovered values from Mitsuba's target are within 1% of the truth and equal the reported error,
+Mitsuba's Adam loss decreases. The target is Mitsuba's render: without Mitsuba nothing runs,
+and the tests that need it are skipped with the reason."""
 
 import numpy as np
 import pytest
@@ -78,7 +80,11 @@ def test_quick_tables_show_the_measured_times(quick, tmp_path):
     hist = table.curves["ours"]
     ratio = _row(table, "ratio")
     for t in module.THRESHOLDS:
-        first = next(s for s, e in zip(hist["seconds"], hist["errors"]) if e <= t)
+        first = next((s for s, e in zip(hist["seconds"], hist["errors"]) if e <= t), None)
+        if first is None:  # below the floor where the models differ (no shadows here)
+            assert ours[f"s to {t:g}"].startswith("not reached")
+            assert ratio[f"s to {t:g}"] == "ours did not reach it"
+            continue
         assert ours[f"s to {t:g}"] == first > 0
         m = next((TICK * (i + 1) for i, e in enumerate(best["errors"]) if e <= t), None)
         expected = (f"> {TICK * config.iterations / first:.3g} (Adam did not reach it)"
@@ -89,14 +95,29 @@ def test_quick_tables_show_the_measured_times(quick, tmp_path):
 
 
 def test_our_fit_is_within_its_reported_error(quick):
+    _need_mitsuba()
     _, tables = quick
     table = tables[0]
     ours = table.curves["ours"]
     error = _error(ours["values"])                      # from the fitted scene, computed here
     reported = _row(table, "ours")["final max rel. error"]
-    assert error <= 1e-4
+    assert error <= 1e-2                                # a peer's image: the issue's 1%
     assert error == pytest.approx(reported, rel=1e-6, abs=1e-12)
-    assert isinstance(_row(table, "ours")["s to 0.0001"], float)
+    assert isinstance(_row(table, "ours")["s to 0.01"], float)
+
+
+def test_without_mitsuba_nothing_is_fitted(monkeypatch):
+    """The target is Mitsuba's: without it the table says why, and no row claims a time."""
+    from diffphong.bench import mitsuba_fit
+
+    def unavailable():
+        raise RuntimeError("mitsuba is not installed (test)")
+
+    monkeypatch.setattr(mitsuba_fit, "_import", unavailable)
+    tables = mitsuba_fit.run(True)
+    assert len(tables) == 1 and tables[0].rows == []
+    assert any("mitsuba is not installed (test)" in n for n in tables[0].notes)
+    assert mitsuba_fit.plot(tables, "/nonexistent") == []
 
 
 def test_mitsuba_adam_loss_decreases(quick):

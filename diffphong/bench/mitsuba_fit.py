@@ -1,12 +1,17 @@
-"""Recovering a diffuse reflectance and a point light's position, side by side with Mitsuba 3:
-Mitsuba (variant llvm_ad_rgb) with Adam as in its gradient-based optimization tutorial,
-against our fitter (`fitting.fit(start, target, "diffuse,light_position")`, Levenberg-Marquardt).
+"""Recovering a diffuse reflectance and a point light's position from a peer's image, side by
+side with Mitsuba 3: Mitsuba (variant llvm_ad_rgb) with Adam as in its gradient-based
+optimization tutorial, against our fitter (`fitting.fit(start, target, "diffuse,light_position")`,
+Levenberg-Marquardt).
 
-Same mesh (the icosphere of mitsuba_side.py) and camera (distance 3, 45 degree field of view)
-on both sides, and the same relative start offsets. Each tool inverts its own renderer: its
-target is rendered by itself from the truth (Mitsuba's at high spp). The models differ (Mitsuba's
-point light falls off as 1 / d^2, ours as 1 / (d + k)); what is compared is the wall time each
-needs to bring the six free numbers to a given maximum relative error against the truth.
+One target for both: Mitsuba's render of the truth at high spp (not an image of ours). Same mesh
+(the icosphere of mitsuba_side.py, written with its vertex normals by `diffphong.mitsuba.write_ply`
+so that both renderers shade with the same ones) and camera (distance 3, 45 degree field of
+view), and the same relative start offsets. Our side fits the scene that SCENE_FORMAT.md maps
+Mitsuba's onto (`diffphong.mitsuba.matching_scene`: intensity I / pi, the inverse square law,
+SUPERSAMPLING x SUPERSAMPLING samples a pixel for the box filter); it has no shadows, so its
+error has a floor where the models differ (the terminator), which the table shows. What is
+compared is the wall time each needs to bring the six free numbers to a given maximum relative
+error against the truth.
 
 Every number is measured in this run: Mitsuba's per-iteration wall times through common.clock
 (after two warm-up iterations that compile its kernels), ours from the per-step history of warm
@@ -23,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import common
-from .common import Table, sphere_mesh, sphere_scene
+from .common import Table, sphere_mesh
 
 #: maximum relative parameter errors at which the time is reported
 THRESHOLDS = (1e-1, 1e-2, 1e-3, 1e-4)
@@ -32,8 +37,12 @@ TRUTH_LIGHT = (2.0, 2.0, 3.0)
 #: start = truth * factor, per number (reflectance RGB, then light x, y, z), on both sides
 START_FACTORS = (1.4, 0.65, 1.35, 1.3, 0.7, 1.3)
 FREE = "diffuse,light_position"
-#: Mitsuba's point light intensity (1 / d^2 falloff); ours is 1 with 1 / (d + 1)
+#: Mitsuba's point light intensity (1 / d^2 falloff); ours is its I / pi with attenuation
+#: {"quadratic": 1} (SCENE_FORMAT.md, "Matching a physically based renderer")
 MITSUBA_INTENSITY = 10.0
+#: our samples a pixel side for Mitsuba's box filter (examples/fit_mitsuba.py: 1 and 4 leave
+#: 13% and 0.7% reflectance errors at 96x96, 8 leaves 0.08%)
+SUPERSAMPLING = 8
 REFLECTANCE_KEY = "mesh.bsdf.reflectance.value"
 LIGHT_KEY = "light.position"
 
@@ -50,7 +59,7 @@ class Config:
     repeats: int                      # our warm fits (the median by time is reported)
 
 
-QUICK = Config(subdivisions=3, side=32, iterations=30, learning_rates=(0.01, 0.03), spp=4,
+QUICK = Config(subdivisions=4, side=64, iterations=30, learning_rates=(0.01, 0.03), spp=4,
                target_spp=256, floor_iterations=10, repeats=2)
 FULL = Config(subdivisions=5, side=256, iterations=300, learning_rates=(0.003, 0.01, 0.03, 0.1),
               spp=4, target_spp=1024, floor_iterations=50, repeats=3)
@@ -151,11 +160,11 @@ def _rank(run: dict):
 
 def run_mitsuba(config: Config, folder: str) -> dict:
     mi, dr = _import()
-    import trimesh
+
+    from ..mitsuba import write_ply
 
     v, f = sphere_mesh(config.subdivisions)
-    ply = os.path.join(folder, "sphere.ply")
-    trimesh.Trimesh(v, f, process=False).export(ply)
+    ply = write_ply(os.path.join(folder, "sphere.ply"), v, f)  # with the vertex normals
     scene = mitsuba_scene(mi, ply, config.side, config.spp)
     params = mi.traverse(scene)
     reference = mi.render(scene, spp=config.target_spp, seed=2**20)
@@ -169,7 +178,7 @@ def run_mitsuba(config: Config, folder: str) -> dict:
     floor = mitsuba_adam(mi, dr, scene, params, reference, truth(), best["lr"],
                          config.floor_iterations, config.spp, seed0=2**22)
     return {"runs": runs, "best": best, "floor": floor, "warmup_seconds": warm["seconds"][-1],
-            "faces": len(f)}
+            "faces": len(f), "target": np.array(reference, np.float32), "ply": ply}
 
 
 def _import():
@@ -180,16 +189,22 @@ def _import():
 # ----------------------------------------------------------------------------- ours
 
 
-def our_scene(config: Config):
-    """sphere_scene with specular 0 and ambient 0 (diffuse and one point light), the truth."""
-    import equinox as eqx
-    import jax.numpy as jnp
+def our_scene(config: Config, ply: str):
+    """The scene of this model that matches Mitsuba's (`diffphong.mitsuba.matching_scene`) on
+    the same mesh file, at the truth."""
+    import json
 
-    s = sphere_scene(config.subdivisions, config.side, config.side, specular=0.0)
-    dt = jnp.result_type(float)
-    s = eqx.tree_at(lambda s: s.objects[0].material.ambient, s, jnp.zeros(3, dt))
-    s = eqx.tree_at(lambda s: s.objects[0].material.diffuse, s, jnp.asarray(TRUTH_DIFFUSE, dt))
-    return eqx.tree_at(lambda s: s.lights[0].position, s, jnp.asarray(TRUTH_LIGHT, dt))
+    from ..mitsuba import matching_scene
+    from ..scene import load_scene
+
+    data = matching_scene(os.path.basename(ply), reflectance=TRUTH_DIFFUSE,
+                          light_position=TRUTH_LIGHT, intensity=MITSUBA_INTENSITY,
+                          eye=(0.0, 0.0, 3.0), fov_y_deg=45.0, width=config.side,
+                          height=config.side, supersampling=SUPERSAMPLING)
+    path = os.path.join(os.path.dirname(ply), "ours.json")
+    with open(path, "w") as fh:
+        json.dump(data, fh)
+    return load_scene(path)
 
 
 def scene_values(scene) -> np.ndarray:
@@ -198,15 +213,14 @@ def scene_values(scene) -> np.ndarray:
                            np.asarray(scene.lights[0].position, np.float64)])
 
 
-def run_ours(config: Config) -> dict:
+def run_ours(config: Config, target, ply: str) -> dict:
+    """Our fits of Mitsuba's `target` (the image run_mitsuba rendered of the mesh file `ply`)."""
     import equinox as eqx
     import jax.numpy as jnp
 
-    import diffphong
     import fitting
 
-    truth_scene = our_scene(config)
-    target = np.asarray(diffphong.render(truth_scene))
+    truth_scene = our_scene(config, ply)
     dt = jnp.result_type(float)
     x0 = start()
     s0 = eqx.tree_at(lambda s: s.objects[0].material.diffuse, truth_scene,
@@ -264,15 +278,20 @@ def run(quick: bool, config: Config | None = None) -> list[Table]:
     grid = Table("mitsuba_fit_lr", "Mitsuba 3 Adam: the learning-rate grid (same run)",
                  ["relative lr", "median s / iteration", *th, "min error", "final error",
                   "first loss", "last loss", "best"])
-    ours = run_ours(config)
-    mitsuba, why = None, None
+    mitsuba, ours, why = None, None, None
     with tempfile.TemporaryDirectory() as folder:
         try:
             mitsuba = run_mitsuba(config, folder)
         except RuntimeError as exc:
             why = f"Mitsuba not run: {exc}"
-        except Exception as exc:  # noqa: BLE001 - a Mitsuba failure is reported, ours still stands
+        except Exception as exc:  # noqa: BLE001 - a Mitsuba failure is reported
             why = f"Mitsuba failed: {type(exc).__name__}: {exc}"
+        if mitsuba is not None:  # the target is Mitsuba's: without it there is nothing to fit
+            ours = run_ours(config, mitsuba["target"], mitsuba["ply"])
+    if mitsuba is None:
+        table.notes.append(f"{why}; the target is Mitsuba's render, so neither side ran")
+        table.curves = {"ours": None, "mitsuba": None, "config": config}
+        return [table]
     if mitsuba is not None:
         best, floor = mitsuba["best"], mitsuba["floor"]
         table.add(f"Mitsuba 3 direct, Adam lr {best['lr']:g} (best of grid)",
@@ -300,7 +319,7 @@ def run(quick: bool, config: Config | None = None) -> list[Table]:
                 ratios.append(f"> {best['seconds'][-1] / o[0]:.3g} (Adam did not reach it)")
             else:
                 ratios.append(m[0] / o[0])
-        table.add("ratio Mitsuba / ours (target >= 20 at 1e-4)", *ratios, "", "", "", "", "")
+        table.add("ratio Mitsuba / ours", *ratios, "", "", "", "", "")
     faces = mitsuba["faces"] if mitsuba else None
     notes = table.notes
     notes.append(
@@ -321,17 +340,19 @@ def run(quick: bool, config: Config | None = None) -> list[Table]:
         f"{config.floor_iterations} iterations at the best lr (how far its steps wander under "
         "the Monte Carlo noise of target and gradients)")
     notes.append(
-        f"ours: fitting.fit(start, target, {FREE!r}) (Levenberg-Marquardt) on the equivalent "
-        "diffphong scene (hard mode, per-pixel Phong, specular 0, ambient 0), noise-free target; "
+        f"ours: fitting.fit(start, target, {FREE!r}) (Levenberg-Marquardt) on Mitsuba's target, "
+        "with the scene SCENE_FORMAT.md maps Mitsuba's onto (diffphong.mitsuba.matching_scene: "
+        f"hard mode, per-pixel Phong, diffuse = rho, intensity {MITSUBA_INTENSITY:g} / pi, "
+        'attenuation {"quadratic": 1}, specular 0, ambient 0, supersampling '
+        f"{SUPERSAMPLING}, the mesh file's vertex normals); no shadows, so its error stops "
+        "where the models differ; "
         f"thresholds from the per-step history of the median of {ours['repeats']} warm fits "
         "(seconds since the compiled solve began); total s = that fit's wall time (checks, "
         "solve and report); compile = the cold fit's compile seconds (cold wall "
         f"{ours['cold_wall_seconds']:.3g} s)")
     notes.append(
-        "the models differ: Mitsuba's point light falls off as 1/d^2, ours as 1/(d+k) with k "
-        "fixed at 1; each tool inverts its own renderer from its own target")
-    if why:
-        table.notes.append(why)
+        "one target for both, Mitsuba's: Adam inverts the renderer that made it, we invert "
+        "this model (no shadows: the smooth-shaded terminator differs)")
     table.curves = {"ours": ours, "mitsuba": mitsuba, "config": config}
     return [table, grid] if mitsuba is not None else [table]
 
@@ -345,7 +366,7 @@ def plot(tables, out_dir) -> list[str]:
 
     table = next(t for t in tables if t.name == "mitsuba_fit")
     curves = getattr(table, "curves", None)
-    if not curves:
+    if not curves or curves["ours"] is None:
         return []
     floor = 1e-8
     fig, ax = plt.subplots(figsize=(8, 6))
