@@ -420,3 +420,29 @@ def test_lone_quadratic_against_intensity_is_one_number(tmp_path, x64):
     # the one number the images do fix is recovered
     ratio = np.asarray(result.scene.lights[0].intensity) / float(result.scene.attenuation.quadratic)
     np.testing.assert_allclose(ratio, 4.0, rtol=1e-5)
+
+
+def test_fit_and_fit_batch_of_supersampled_scenes(tmp_path, x64):
+    """A supersampled hard scene is fitted through its shaded and averaged samples (never the
+    per-pixel shortcut, which would shade pixel centres): fitting.fit and fitting.fit_batch
+    recover the diffuse coefficient and the light of their own renders."""
+    import fitting
+
+    scene, meshes = _sphere(attenuation={"quadratic": 1.0}, raster={"supersampling": 2},
+                            lights=[{"position": [1.5, 1.2, 2.0], "intensity": 4.0}])
+    scene["image"]["width"], scene["image"]["height"] = 16, 12
+    truth = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    truths = [eqx.tree_at(lambda s: s.objects[0].material.diffuse, truth,
+                          jnp.asarray(d)) for d in ([0.7, 0.5, 0.3], [0.2, 0.4, 0.6])]
+    targets = [np.asarray(diffphong.render(t)) for t in truths]
+    starts = [eqx.tree_at(lambda s: (s.objects[0].material.diffuse, s.lights[0].position), t,
+                          (t.objects[0].material.diffuse * 1.3, t.lights[0].position * 0.85))
+              for t in truths]
+    single = fitting.fit(starts[0], targets[0], "diffuse,light_position")
+    batched = fitting.fit_batch(starts, targets, "diffuse,light_position")
+    for result, t in [(single, truths[0])] + list(zip(batched, truths)):
+        assert result.result == "successful", result.message
+        np.testing.assert_allclose(np.asarray(result.scene.objects[0].material.diffuse),
+                                   np.asarray(t.objects[0].material.diffuse), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(result.scene.lights[0].position),
+                                   np.asarray(t.lights[0].position), rtol=1e-5)
