@@ -28,8 +28,7 @@ SHADINGS = ("phong", "gouraud", "flat")
 RASTER_MODES = ("hard", "soft")
 SPECULAR_MODELS = ("phong", "blinn")
 FREE_NAMES = ("ambient", "diffuse", "specular", "shininess", "attenuation_k",
-              "light_position", "light_intensity", "ambient_light", "attenuation_constant",
-              "attenuation_linear", "attenuation_quadratic")
+              "light_position", "light_intensity", "ambient_light")
 
 
 class StaticArray:
