@@ -227,7 +227,7 @@ def scene_from_dict(data: dict[str, Any], path: str = "<scene>") -> Scene:
     ambient_light = f.triple(data.get("ambient_light", 0.0), "ambient_light", lo=0.0)
     lights = _lights_from_list(f, data.get("lights", []))
 
-    if "attenuation_k" in data and "attenuation" in data:
+    if "attenuation_k" in data and data.get("attenuation") is not None:  # null: not given
         f.fail("attenuation", "given together with attenuation_k; attenuation_k is shorthand "
                "for {\"constant\": k, \"linear\": 1}: give one of the two keys")
     k = data.get("attenuation_k", None)

@@ -292,6 +292,14 @@ def test_new_keys_load_and_round_trip(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_null_attenuation_is_no_section(tmp_path):
+    """`"attenuation": null` is the key left out, also next to attenuation_k."""
+    scene, meshes = _sphere()
+    scene["attenuation"] = None
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    assert loaded.attenuation is None and float(loaded.attenuation_k) == 1.0
+
+
 def test_lecture_scene_saves_without_the_new_keys(tmp_path):
     out = tmp_path / "saved.json"
     diffphong.save_scene(_load(tmp_path), out)
