@@ -414,7 +414,7 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
     else:
         built = []
         for scene, target, sqrt_w in zip(scenes, checked_targets, sqrt_ws):
-            built.append(build_problem([scene], [target], layout, [sqrt_w]))
+            built.append(build_problem([scene], [target], layout, [sqrt_w], samples=False))
             if progress is not None:
                 progress(1)
         common = _shapes_of(built[0]) if shapes is None else shapes

@@ -4,7 +4,9 @@
 rasterizes each view (geometry and camera fixed), and for hard-mode per-pixel Phong shading
 it goes one step further and keeps, for every pixel that is drawn and has weight, the
 interpolated world-space point, unit normal, view direction and object index. A residual
-evaluation is then the Phong model at those points and nothing else. Other shading modes and
+evaluation is then the Phong model at those points and nothing else. With supersampling the
+same is kept per drawn sample, and a pixel is the mean of its samples' colours and of the
+background for its samples that no face covers (SCENE_FORMAT.md). Other shading modes and
 soft mode keep the Fragments and re-run shading and blending (`_shade_impl`); with the camera
 free (soft mode) every evaluation rasterizes again.
 
@@ -38,6 +40,10 @@ class View(eqx.Module):
 
     kind "pixels": `target` (n, 3) and `sqrt_weight` (n, 3) of the n drawn pixels with weight,
         `points`, `normals`, `view_dirs` (n, 3, world space) and `object_index` (n,).
+    kind "samples" (supersampling s): `target`, `sqrt_weight` (n, 3) of the n pixels with weight
+        that some face covers; `points`, `normals`, `view_dirs`, `object_index` of their m
+        drawn samples, `sample_pixel` (m,) the pixel of each, and `fill` (n, 3) the background's
+        share of each pixel (its uncovered samples / s^2 times the background).
     kind "image": `target`, `sqrt_weight` (H, W, 3), `geometry` and `fragments` (fixed).
     kind "raster": `target`, `sqrt_weight` (H, W, 3); the scene is rasterized every time.
     `background` (scalar) is the sum of squared weighted residuals of the pixels a "pixels"
@@ -53,7 +59,10 @@ class View(eqx.Module):
     object_index: Array | None = None
     geometry: Geometry | None = None
     fragments: Fragments | None = None
+    sample_pixel: Array | None = None
+    fill: Array | None = None
     kind: str = eqx.field(static=True, default="pixels")
+    samples_per_pixel: int = eqx.field(static=True, default=1)
 
 
 class Problem(eqx.Module):
@@ -73,6 +82,11 @@ def _view_residual(scene: Scene, view: View) -> Float[Array, " N"]:
     if view.kind == "pixels":
         colour = phong(scene, view.points, view.normals, view.view_dirs, view.object_index)
         return jnp.ravel((colour - view.target) * view.sqrt_weight)
+    if view.kind == "samples":
+        samples = phong(scene, view.points, view.normals, view.view_dirs, view.object_index)
+        colour = jax.ops.segment_sum(samples, view.sample_pixel, view.target.shape[0],
+                                     indices_are_sorted=True) / view.samples_per_pixel
+        return jnp.ravel((colour + view.fill - view.target) * view.sqrt_weight)
     if view.kind == "image":
         image = _shade_impl(scene, view.geometry, view.fragments)
     else:
@@ -199,11 +213,43 @@ def _pixel_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
                 view_dirs=view_dirs[rows, cols], object_index=obj[rows, cols], kind="pixels")
 
 
+def _sample_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
+    """`_pixel_view` for a supersampled scene: per drawn sample of the covered pixels with
+    weight, its point, normal, view direction, object and pixel; per such pixel the
+    background's share (see View)."""
+    n, height, width = scene.raster.supersampling, scene.height, scene.width
+    points, normals, view_dirs, obj = jax.device_get(_pixel_arrays(scene, fragments))
+    valid = np.asarray(fragments.valid[..., 0])                           # (n H, n W)
+    count = valid.reshape(height, n, width, n).sum(axis=(1, 3))            # (H, W)
+    keep = (count > 0) & np.any(np.asarray(sqrt_w) > 0, axis=-1)
+    rows, cols = np.nonzero(keep)
+    index = np.full((height, width), -1, np.int64)
+    index[rows, cols] = np.arange(rows.size)
+    # samples in the order of their pixels (sorted ids for segment_sum)
+    sample_pixel = np.repeat(np.repeat(index, n, 0), n, 1)
+    drawn = valid & (sample_pixel >= 0)
+    order = np.argsort(sample_pixel[drawn], kind="stable")
+    pick = lambda a: a[drawn][order]  # noqa: E731
+    dtype = points.dtype
+    background = np.asarray(scene.background, np.float64)
+    share = (1.0 - count[rows, cols] / (n * n))[:, None]
+    bg = (background[None, None, :] - np.asarray(target)) * np.asarray(sqrt_w)
+    outside = np.asarray(np.sum(np.where((count == 0)[..., None], bg, 0.0) ** 2), dtype)
+    return View(target=np.asarray(target[rows, cols], dtype),
+                sqrt_weight=np.asarray(sqrt_w[rows, cols], dtype), background=outside,
+                points=pick(points), normals=pick(normals), view_dirs=pick(view_dirs),
+                object_index=pick(obj), sample_pixel=np.asarray(pick(sample_pixel), np.int32),
+                fill=np.asarray(share * background, dtype), kind="samples",
+                samples_per_pixel=n * n)
+
+
 def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
-                  sqrt_weights: Sequence) -> Problem:
+                  sqrt_weights: Sequence, samples: bool = True) -> Problem:
     """Rasterizes each scene once and caches what its residual needs (see the module doc).
 
     `targets[i]` and `sqrt_weights[i]` are (H, W, 3) arrays for `scenes[i]`, already checked.
+    `samples`: a supersampled hard per-pixel Phong scene keeps its drawn samples (kind
+    "samples"); False keeps its fragments instead (kind "image", as fit_batch pads them).
     """
     views = []
     dtype = jnp.result_type(float)
@@ -218,11 +264,11 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
                               jnp.zeros((), dtype), kind="raster"))
             continue
         fragments = rasterize(scene)
-        # a supersampled pixel is a mean of samples (some of them background): the image view
-        # shades and averages them (`_shade_impl`)
-        if scene.raster.mode == "hard" and scene.shading == "phong" \
-                and scene.raster.supersampling == 1:
+        per_pixel = scene.raster.mode == "hard" and scene.shading == "phong"
+        if per_pixel and scene.raster.supersampling == 1:
             views.append(_pixel_view(scene, fragments, target, sqrt_w))
+        elif per_pixel and samples:
+            views.append(_sample_view(scene, fragments, target, sqrt_w))
         else:
             views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),
                               jnp.zeros((), dtype), geometry=_geometry(scene),

@@ -446,6 +446,20 @@ def test_fit_and_fit_batch_of_supersampled_scenes(tmp_path, x64):
     starts = [eqx.tree_at(lambda s: (s.objects[0].material.diffuse, s.lights[0].position), t,
                           (t.objects[0].material.diffuse * 1.3, t.lights[0].position * 0.85))
               for t in truths]
+    # the samples' view (fit) and the fragments' view (fit_batch) are one model: same cost and
+    # Jacobian at the start, where the residuals are far from 0
+    layout = fitting.make_layout("diffuse,light_position", [starts[0]])
+    ones = np.ones(targets[0].shape)
+    views = [fitting.build_problem([starts[0]], [targets[0]], layout, [ones], samples=s)
+             for s in (True, False)]
+    assert [p.views[0].kind for p in views] == ["samples", "image"]
+    theta = jnp.asarray(fitting.to_theta(layout, starts[0]))
+    costs = [float(fitting.cost(theta, p)) for p in views]
+    assert costs[0] > 1e-3
+    np.testing.assert_allclose(costs[0], costs[1], rtol=1e-10)
+    jacobians = [np.asarray(fitting.objective.jacobian(theta, p)) for p in views]
+    np.testing.assert_allclose(np.linalg.norm(jacobians[0], axis=0),
+                               np.linalg.norm(jacobians[1], axis=0), rtol=1e-10)
     single = fitting.fit(starts[0], targets[0], "diffuse,light_position")
     batched = fitting.fit_batch(starts, targets, "diffuse,light_position")
     for result, t in [(single, truths[0])] + list(zip(batched, truths)):
