@@ -5,7 +5,8 @@ The public API is what this module exports; the fitter (`fitting`) and the appli
 Importing it loads neither of them, and changes nothing process-wide.
 
 - Scenes: `load_scene`, `save_scene`, `scene_from_dict`, `scene_to_dict`, the pytrees
-  `Scene`, `Camera`, `Light`, `Material`, `Mesh`, `SceneObject`, `Raster`.
+  `Scene`, `Camera`, `Light`, `Material`, `Mesh`, `SceneObject`, `Raster`,
+  `Attenuation`.
 - Rendering: `render`; its halves `rasterize` (-> `Fragments`) and `shade_fragments`.
 - Stages as traceable functions, for programs of one's own (the fitter's): `scene_geometry`
   (-> `Geometry`, world frame), `rasterize_geometry` (-> `Fragments`, `RasterStats`),
@@ -30,18 +31,19 @@ from .raster import Capacities, Fragments, RasterStats
 from .render import (canonicalize, capacity_key, grow_until_fits, rasterize, rasterize_geometry,
                      render, render_with_capacities, reserve_capacities, shade_and_blend,
                      shade_fragments)
-from .scene import (FREE_NAMES, Camera, Light, Material, Mesh, Raster, Scene, SceneObject,
-                    StaticArray, load_scene, save_scene, scene_from_dict, scene_to_dict)
+from .scene import (FREE_NAMES, Attenuation, Camera, Light, Material, Mesh, Raster, Scene,
+                    SceneObject, StaticArray, load_scene, save_scene, scene_from_dict,
+                    scene_to_dict)
 from .shading import Geometry, phong, scene_geometry
 
 __all__ = [
-    "Camera", "Capacities", "DiffphongError", "FREE_NAMES", "Fragments", "Geometry",
+    "Attenuation", "Camera", "Capacities", "DiffphongError", "FREE_NAMES", "Fragments", "Geometry",
     "GradcheckReport", "Light", "Material", "Mesh", "Raster", "RasterStats", "Scene",
     "SceneObject", "StaticArray", "caches", "canonicalize", "capacity_key", "clear_caches",
     "counted_capacities", "enable_compile_cache", "gradcheck", "grow_until_fits",
     "keep_freed_memory", "load_scene", "phong", "rasterize", "rasterize_geometry",
-    "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize", "save_scene",
-    "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
+    "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize",
+    "save_scene", "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
     "shade_fragments", "view_direction", "write_image",
 ]
 __version__ = "0.1.0"

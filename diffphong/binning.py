@@ -82,7 +82,7 @@ def binning_needs(scene: Scene) -> RasterStats:
     failing that, by the retry."""
     cam = scene.camera
     soft = scene.raster.mode == "soft"
-    width, height, tile = scene.width, scene.height, tile_for(soft)
+    width, height, tile = scene.sample_width, scene.sample_height, tile_for(soft)
     ntx, nty = -(-width // tile), -(-height // tile)
     margin_px = (np.sqrt(float(scene.raster.sigma) * COVERAGE_LOGIT) if soft else 0.0) * height / 2
     aspect = width / height

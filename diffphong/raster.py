@@ -161,6 +161,8 @@ def _piece_rows(screen: Array, depth: Array, soft: bool, perspective: bool) -> A
         cols += [-e[:, 1] / area, e[:, 0] / area, (e[:, 1] * u[:, 0] - e[:, 0] * u[:, 1]) / area]
     zkey = 1.0 / jnp.maximum(depth, 1e-30) if perspective else depth
     cols += [zkey[:, 0], zkey[:, 1], zkey[:, 2]]
+    if not soft:  # the key as corner 2's plus the weights of corners 0 and 1 (`_pixel_keys`)
+        cols += [zkey[:, 0] - zkey[:, 2], zkey[:, 1] - zkey[:, 2]]
     if soft:
         for u, v in ((a, b), (b, c), (c, a)):
             e = v - u
@@ -190,9 +192,17 @@ def _pixel_keys(r: Array, px: Array, py: Array, valid: Array, soft: bool, perspe
         s = w[0] + w[1] + w[2]
         inv_s = 1.0 / jnp.where(s > 0, s, 1.0)
         w = [x * inv_s for x in w]
+        z = w[0] * col(9) + w[1] * col(10) + w[2] * col(11)
     else:
         keep = inside
-    z = w[0] * col(9) + w[1] * col(10) + w[2] * col(11)
+        # The weights (w0, w1, 1 - w0 - w1), which sum to 1, not the three affine functions:
+        # at a sliver (tiny screen area, huge coefficients) those cancel in float32 and need
+        # not sum to 1 (0.9957 at a grazing front face of an icosphere's outline), an error
+        # relative to the depth itself that let a back face 7e-4 farther win. Summing to 1,
+        # the key is that of a point of the face's plane, its error relative to the depth
+        # range across the face. The same as dividing by the sum, without the division (and
+        # one product fewer than before).
+        z = col(11) + w[0] * col(12) + w[1] * col(13)
     if perspective:
         z = -z  # the largest sum of w / depth is the nearest point
     return jnp.where(keep & valid[:, None], z, jnp.inf)
@@ -357,12 +367,20 @@ def rasterize_pieces(screen: Float[Array, "P 3 2"], depth: Float[Array, "P 3"],
         w = [x / s for x in w]
     else:
         dist2 = jnp.zeros(ids.shape, screen.dtype)
+        # Hard mode: at a sliver the screen-space barycentrics need not sum to 1 in float32
+        # (as in `_pixel_keys`), which would scale the depth (and, orthographic, the point):
+        # renormalised. Perspective: the corrected weights below are rescaled anyway, so
+        # only the depth takes the sum (dividing all three weights first cost more).
+        total = w[0] + w[1] + w[2]
+        total = jnp.where(total != 0, total, 1.0)
+        if not perspective:
+            w = [x / total for x in w]
     if perspective:
         w = [x / zc for x, zc in zip(w, c[6:9])]
         s = w[0] + w[1] + w[2]
         s = jnp.where(s > 0, s, 1.0)
         w = [x / s for x in w]
-        z = 1.0 / s
+        z = 1.0 / s if soft else total / s
     else:
         z = w[0] * c[6] + w[1] * c[7] + w[2] * c[8]
     if bary is None:  # each piece is its whole face

@@ -84,13 +84,15 @@ def padded_view(view: View, s: Shapes) -> View:
                              "would rasterize in every step); fit it with fitting.fit")
     g, f = view.geometry, view.fragments
     h, w, k = s.height, s.width, f.face.shape[-1]
+    n = f.face.shape[-3] // view.target.shape[-3]  # supersampling: n x n fragments a pixel
     geometry = Geometry(vertices=pad(g.vertices, (s.vertices, 3)),
                         vertex_normals=pad(g.vertex_normals, (s.vertices, 3)),
                         faces=pad(g.faces, (s.faces, 3)), face_object=pad(g.face_object, (s.faces,)),
                         vertex_object=pad(g.vertex_object, (s.vertices,)))
-    fragments = Fragments(face=pad(f.face, (h, w, k)), bary=pad(f.bary, (h, w, k, 3)),
-                          depth=pad(f.depth, (h, w, k), 1.0), dist2=pad(f.dist2, (h, w, k)),
-                          valid=pad(f.valid, (h, w, k), False))
+    fh, fw = n * h, n * w
+    fragments = Fragments(face=pad(f.face, (fh, fw, k)), bary=pad(f.bary, (fh, fw, k, 3)),
+                          depth=pad(f.depth, (fh, fw, k), 1.0), dist2=pad(f.dist2, (fh, fw, k)),
+                          valid=pad(f.valid, (fh, fw, k), False))
     return View(target=pad(view.target, (h, w, 3)), sqrt_weight=pad(view.sqrt_weight, (h, w, 3)),
                 background=np.asarray(view.background), geometry=geometry, fragments=fragments,
                 kind="image")

@@ -104,7 +104,8 @@ def batchable(scenes: Sequence[Scene], layout: Layout) -> bool:
     """Whether every problem caches per-pixel points (hard mode, per-pixel Phong, camera
     fixed): then preparation is batched per group of problems of one structure."""
     return not any(u.kind == "camera" for u in layout.units) and all(
-        s.raster.mode == "hard" and s.shading == "phong" for s in scenes)
+        s.raster.mode == "hard" and s.shading == "phong" and s.raster.supersampling == 1
+        for s in scenes)
 
 
 def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | None) -> tuple:
@@ -185,7 +186,7 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
     else:
         built = []
         for scene, target, sqrt_w in zip(scenes, checked_targets, sqrt_ws):
-            built.append(build_problem([scene], [target], layout, [sqrt_w]))
+            built.append(build_problem([scene], [target], layout, [sqrt_w], samples=False))
             if progress is not None:
                 progress(1)
         common = shapes_of(built[0]) if shapes is None else shapes

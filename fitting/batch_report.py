@@ -20,10 +20,11 @@ from .result import FitResult, grouped_errors
 from .solve import SolverConfig, result_name
 from .uncertainty import TOLERANCE, analyse_batch, length_scales
 
-__all__ = ["centres", "finish"]
+__all__ = ["finish", "scene_centre"]
 
 
-def centres(scene: Scene) -> np.ndarray:
+def scene_centre(scene: Scene) -> np.ndarray:
+    """The mean of every vertex of `scene` (world frame): where its length scale is taken."""
     return np.mean(np.concatenate([np.asarray(o.mesh.vertices) for o in scene.objects]), 0)
 
 
@@ -44,7 +45,7 @@ def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: fl
         refs = np.zeros((n, 3))
         centres = cameras = refs
     else:
-        centres = np.stack([centres(s) for s in prepared.scenes])
+        centres = np.stack([scene_centre(s) for s in prepared.scenes])
         cameras = np.stack([np.asarray(s.camera.target) for s in prepared.scenes])
     scales = length_scales(layout, thetas, centres, cameras)
     infos = analyse_batch(layout, thetas, out["r"], out["jac"], models, sizes, scales, tol,

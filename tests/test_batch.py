@@ -325,7 +325,7 @@ def test_batched_report_equals_analyse_per_problem(tmp_path, x64):
     r, jac = jax.vmap(both)(stacked, jnp.asarray(thetas))
     view = prepared.problems.views[0]
     models = np.asarray(view.target * view.sqrt_weight).reshape(len(starts), -1)
-    centres = np.stack([batch_report.centres(s) for s in starts])
+    centres = np.stack([batch_report.scene_centre(s) for s in starts])
     cameras = np.stack([np.asarray(s.camera.target) for s in starts])
     infos = analyse_batch(layout, thetas, r, jac, models, [x.stop for x in prepared.rows],
                           length_scales(layout, thetas, centres, cameras), rows=prepared.rows)
