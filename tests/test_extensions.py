@@ -357,6 +357,7 @@ def test_gradcheck_new_leaves_hard(tmp_path, x64):
     assert report.ok, report.table()
 
 
+@pytest.mark.slow  # a soft float64 gradient at 2x2 samples: ~27 s cold; in .ci/run's slow step
 def test_gradcheck_new_leaves_soft_supersampled(tmp_path, x64):
     """Soft mode with supersampling: the coefficients, the light and the vertices (through the
     coverage of the n x n samples)."""
@@ -430,6 +431,7 @@ def test_lone_quadratic_against_intensity_is_one_number(tmp_path, x64):
     np.testing.assert_allclose(ratio, 4.0, rtol=1e-5)
 
 
+@pytest.mark.slow  # float64 fit and fit-batch programs: ~31 s cold; in .ci/run's slow step
 def test_fit_and_fit_batch_of_supersampled_scenes(tmp_path, x64):
     """A supersampled hard scene is fitted through its shaded and averaged samples (never the
     per-pixel shortcut, which would shade pixel centres): fitting.fit and fitting.fit_batch
