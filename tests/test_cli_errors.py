@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffphong import cli
+from diffphong_apps import cli
 from diffphong.errors import DiffphongError
 
 sys.path.insert(0, os.path.dirname(__file__))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import diffphong
-from diffphong import cli
+from diffphong_apps import cli
 from scenes import icosphere, material, scene_dict, write_scene
 
 OLD_JSON = b'{"old": "fitted scene, must survive"}\n'

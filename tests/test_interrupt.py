@@ -160,7 +160,8 @@ def test_signal_while_writing_keeps_the_old_file(tmp_path, monkeypatch, signum):
     import contextlib
     import io
 
-    from diffphong import cli, images
+    from diffphong import images
+    from diffphong_apps import cli
 
     vertices, faces = scenes.icosphere(1)
     scene = scenes.scene_dict([("sphere.obj", scenes.material())], width=16, height=12)
