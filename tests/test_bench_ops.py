@@ -1,4 +1,4 @@
-"""The operation-level profile of a soft forward+backward (diffphong/bench/ops.py)."""
+"""The operation-level profile of a soft forward+backward (diffphong_apps/bench/ops.py)."""
 
 import pytest
 

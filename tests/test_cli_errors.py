@@ -3,7 +3,7 @@ field, a non-zero exit, no traceback, existing outputs unchanged byte for byte, 
 files left behind.
 
 The table runs in-process through `diffphong_apps.cli.main` (one jax import for all cases); a few
-cases also run as real subprocesses (`python -m diffphong ...`), in parallel, to check what a
+cases also run as real subprocesses (`python -m diffphong_apps ...`), in parallel, to check what a
 user sees on the terminal, C-level logging included.
 """
 
@@ -380,7 +380,7 @@ SUBPROCESS_FIT = ["target-wrong-size"]
 
 
 def test_real_subprocesses(world):
-    """What a user sees: run in parallel, each a fresh `python -m diffphong` process."""
+    """What a user sees: run in parallel, each a fresh `python -m diffphong_apps` process."""
     root, good = world
     runs = [(_render_argv(root, good, n), RENDER_CASES[n][2]) for n in SUBPROCESS_RENDER]
     if HAVE_FIT:

@@ -3,7 +3,7 @@ batch system or `kill` sends it): the run exits with 130 and one `error: interru
 writes no partial output, leaves every existing file byte for byte as it was and leaves no
 temporary file behind.
 
-The runs go at once (each is a fresh `python -m diffphong` process) and each is signalled
+The runs go at once (each is a fresh `python -m diffphong_apps` process) and each is signalled
 as soon as it has shown that it is mid-way: a solver iteration printed, a dataset scene written.
 """
 
