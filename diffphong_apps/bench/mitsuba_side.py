@@ -6,39 +6,18 @@ forward+backward (gradient to the vertex positions) against our soft forward+bac
 
 from __future__ import annotations
 
-import glob
 import os
 import tempfile
 
 import numpy as np
+
+from diffphong.mitsuba import import_mitsuba
 
 from .common import (Table, loss_grad, round_ratios, sphere_mesh, sphere_scene,
                      time_interleaved)
 
 #: calls of each renderer in a row per round: the first after the other renderer, then warm
 RUN = 3
-_LLVM_GLOBS = ["/usr/lib/x86_64-linux-gnu/libLLVM-1*.so*", "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
-               "/usr/lib/llvm-*/lib/libLLVM*.so*"]
-
-
-def import_mitsuba():
-    """(mitsuba, drjit) with the llvm_ad_rgb variant, or raises RuntimeError saying why."""
-    if "DRJIT_LIBLLVM_PATH" not in os.environ:
-        found = sorted(p for g in _LLVM_GLOBS for p in glob.glob(g))
-        if found:
-            os.environ["DRJIT_LIBLLVM_PATH"] = found[-1]
-    try:
-        import drjit as dr
-        import mitsuba as mi
-    except ImportError as exc:
-        raise RuntimeError(f"mitsuba is not installed ({exc}); pip install mitsuba") from None
-    try:
-        mi.set_variant("llvm_ad_rgb")
-        mi.set_log_level(mi.LogLevel.Error)
-    except Exception as exc:  # noqa: BLE001 - report the reason, whatever it is
-        raise RuntimeError(f"mitsuba variant llvm_ad_rgb unavailable: {exc} (an LLVM shared "
-                           "library is needed, found through DRJIT_LIBLLVM_PATH)") from None
-    return mi, dr
 
 
 def _look_at(mi):
