@@ -132,4 +132,83 @@ def run(quick: bool) -> list[Table]:
                        "'rounds 25-75%': quartiles of the per-round ratios")
     table.notes.append("Mitsuba's gradient is to the vertex positions only; ours is to every "
                        "leaf (vertices, normals none, material, light, camera)")
-    return [table]
+    return [table, gradient_table(mi, dr, quick)]
+
+
+def _mse_gradients(mi, dr, ply, side, target):
+    """Mitsuba's forward+backward of the mean squared error against `target` (`direct_projective`,
+    1 spp, a new seed each call), to the BSDF's reflectance and to the vertex positions."""
+    scene = mitsuba_scene(mi, ply, side, "direct_projective")
+    params = mi.traverse(scene)
+    state = {"seed": 100}
+    reference = mi.TensorXf(np.asarray(target, np.float32))
+
+    def gradient(key):
+        def call():
+            state["seed"] += 1
+            dr.enable_grad(params[key])
+            params.update()
+            image = mi.render(scene, params, spp=1, seed=state["seed"])
+            dr.backward(dr.mean(dr.square(image - reference)))
+            out = np.array(dr.grad(params[key]))
+            dr.disable_grad(params[key])
+            return out
+        return call
+    return gradient("mesh.bsdf.reflectance.value"), gradient("mesh.vertex_positions")
+
+
+def gradient_table(mi, dr, quick: bool) -> Table:
+    """The gradient pairs: our hard `jax.grad` of the mean squared error over the whole scene
+    against Mitsuba's gradient of it to the reflectance, and our soft forward+backward against
+    Mitsuba's to the vertex positions; and our hard gradient against our hard forward."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import trimesh
+
+    from diffphong import render
+
+    table = Table("mitsuba_gradients", "Gradients of the mean squared error, side by side with "
+                  "Mitsuba 3 (llvm_ad_rgb, direct_projective, 1 spp)",
+                  ["faces", "pixels", "ours hard forward ms", "ours hard grad ms",
+                   "hard grad / forward", "Mitsuba grad to reflectance ms",
+                   "hard grad / reflectance grad", "ours soft fwd+bwd ms",
+                   "Mitsuba grad to vertices ms", "soft / vertex grad"])
+    sub, side = (3, 64) if quick else (5, 256)
+    repeats = 3 if quick else 15
+    with tempfile.TemporaryDirectory() as folder:
+        v, f = sphere_mesh(sub)
+        ply = os.path.join(folder, f"sphere{sub}.ply")
+        trimesh.Trimesh(v, f, process=False).export(ply)
+        target = np.array(mi.render(mitsuba_scene(mi, ply, side, "direct", spp=16)))
+        try:
+            m_refl, m_vert = _mse_gradients(mi, dr, ply, side, target)
+            m_refl(), m_vert()  # Mitsuba's kernels compile on the first call
+        except Exception as exc:  # noqa: BLE001
+            table.notes.append(f"Mitsuba failed: {type(exc).__name__}: {exc}")
+            return table
+        ours_target = jnp.asarray(target)
+
+        def mse_grad(scene):
+            render(scene)  # sizes the capacities outside the transformation
+            return eqx.filter_jit(eqx.filter_grad(
+                lambda s: jnp.mean((render(s) - ours_target) ** 2)))
+
+        hard = sphere_scene(sub, side, side)
+        soft = sphere_scene(sub, side, side, mode="soft", k=8)
+        g_hard, g_soft = mse_grad(hard), mse_grad(soft)
+        leaves = lambda g, s: jax.tree_util.tree_leaves(g(s))  # noqa: E731
+        t = time_interleaved({"hard": lambda: render(hard), "hard_grad": lambda: leaves(g_hard, hard),
+                              "reflectance": m_refl, "soft": lambda: leaves(g_soft, soft),
+                              "vertices": m_vert}, repeats, warmup=2, run=RUN)
+        ms = {name: 1e3 * t[name]["warm_median"] for name in t}
+        table.add(len(f), f"{side}x{side}", ms["hard"], ms["hard_grad"],
+                  ms["hard_grad"] / ms["hard"], ms["reflectance"],
+                  ms["hard_grad"] / ms["reflectance"], ms["soft"], ms["vertices"],
+                  ms["soft"] / ms["vertices"])
+    table.notes.append("targets (issue 'Meshes are data'): hard grad <= 3x hard forward and "
+                       "<= 1.0x Mitsuba's reflectance gradient; soft fwd+bwd <= 1.0x Mitsuba's "
+                       f"vertex gradient. Warm medians of {repeats} interleaved rounds; the "
+                       "target image is Mitsuba's direct render at 16 spp; ours differentiates "
+                       "every leaf of the scene, Mitsuba one parameter")
+    return table
