@@ -3,7 +3,7 @@
 This module imports nothing but the standard library, so that building the parser (and
 `--help`) costs no JAX import; each command's module (`commands/<name>.py`, its `run`) is
 imported only when the command runs. Choices that the renderer also defines (shading modes,
-mesh kinds, solvers, bench families) are written out here; `tests/test_cli_fast.py` checks
+mesh kinds, solvers, bench families) are written out here; `tests/test_layers.py` checks
 that they equal the library's.
 """
 
