@@ -256,7 +256,7 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
     norm, the stall stops of GaussNewtonFamily), evaluated step for step in the same order.
     In float64 it takes the same steps on noise-free targets; where the last steps are
     decided at rounding level (noise, a model that cannot match the target) their number
-    can differ, the solution not (tests/fitter/test_batch.py). Its loop carries the residuals,
+    can differ, the solution not (tests/test_batch.py). Its loop carries the residuals,
     J^T J and J^T r of the accepted point, not the Jacobian, which under vmap is what the
     batch's loop would otherwise copy and select every step."""
     dtype = theta0.dtype

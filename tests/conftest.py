@@ -8,21 +8,16 @@ to 493 s (2026-12-17).
   (`DIFFPHONG_CACHE_DIR`, by default `~/.cache/diffphong/jax-tests`), so a rerun recompiles
   only what changed.
 - Stored render programs (diffphong/programs.py) are off, so that trace counts mean what the
-  tests say; tests/renderer/test_programs.py turns them on where it tests them.
-- Freed memory is not kept (diffphong/memory.py; tests/renderer/test_memory_reuse.py sets it per
+  tests say; tests/test_programs.py turns them on where it tests them.
+- Freed memory is not kept (diffphong/memory.py; tests/test_memory_reuse.py sets it per
   process).
 - XLA's C++ log is quiet (`TF_CPP_MIN_LOG_LEVEL=3`, as the command line sets it): with the
   persistent cache on, XLA logs a harmless "machine feature ... not supported" line for
   every executable it loads, and those lines would fill a failing test's captured stderr.
-  tests/apps/test_cli_errors.py removes it where it checks that the command line sets it itself.
+  tests/test_cli_errors.py removes it where it checks that the command line sets it itself.
 """
 
 import os
-import sys
-
-# the test files mirror the packages (tests/renderer, fitter, synth, apps); the oracle
-# (reference.py) and the scene builders (scenes.py) they share live here, in tests/
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 os.environ.setdefault("DIFFPHONG_CACHE_DIR", os.path.join(
     os.path.expanduser("~"), ".cache", "diffphong", "jax-tests"))

@@ -17,7 +17,7 @@ from data_synth import (MESH_KINDS, SceneRanges, parameter_values, perturb_scene
                         sample_scene, write_dataset, write_scene)
 from diffphong import DiffphongError, load_scene, read_image, render
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_same_seed_same_scene_and_different_seeds_differ():

@@ -43,7 +43,7 @@ SCRIPT = textwrap.dedent("""
 @pytest.mark.slow
 def test_soft_512_100k_faces_forward_backward_memory(tmp_path):
     import os
-    tests = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    tests = os.path.dirname(os.path.abspath(__file__))
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), tests],
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]

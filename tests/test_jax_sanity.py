@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-CHECK = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "jax_cpu_miscompile_check.py")
+CHECK = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "jax_cpu_miscompile_check.py")
 
 
 def _two_reductions(z, x, w):

@@ -12,8 +12,8 @@ What fixes a compiled function (shading, raster mode, projection, culling, null 
 of lights and objects, mesh connectivity) takes a few values, cycled over STRUCTURES; all the
 rest varies per scene, so 10,000 scenes cost a dozen compilations.
 
-    python -m tests.renderer.test_random_scenes --count 10000      # the benchmark of BENCHMARKS.md
-    pytest -m slow tests/renderer/test_random_scenes.py            # fewer scenes, same checks
+    python -m tests.test_random_scenes --count 10000      # the benchmark of BENCHMARKS.md
+    pytest -m slow tests/test_random_scenes.py            # fewer scenes, same checks
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import scenes  # noqa: E402
 
 from diffphong import Capacities, render, scene_from_dict  # noqa: E402

@@ -22,7 +22,7 @@ import pytest
 
 from fitting import linalg
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+sys.path.insert(0, os.path.dirname(__file__))
 import scenes as ts  # noqa: E402
 
 

@@ -25,7 +25,7 @@ import pytest
 from diffphong_apps import cli
 from diffphong.errors import DiffphongError
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+sys.path.insert(0, os.path.dirname(__file__))
 import scenes  # noqa: E402
 
 HAVE_FIT = importlib.util.find_spec("diffphong_apps.commands.fit") is not None

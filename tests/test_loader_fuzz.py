@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 from diffphong import load_scene, render
 from diffphong.errors import DiffphongError
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+sys.path.insert(0, os.path.dirname(__file__))
 import scenes  # noqa: E402
 
 FUZZ = settings(max_examples=100, deadline=None, derandomize=True,

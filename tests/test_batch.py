@@ -20,7 +20,7 @@ import textwrap
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+sys.path.insert(0, os.path.dirname(__file__))
 import scenes as ts  # noqa: E402
 
 from diffphong import caches  # noqa: E402

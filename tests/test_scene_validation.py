@@ -18,7 +18,7 @@ from diffphong import load_scene, render, save_scene, scene_from_dict
 from diffphong.errors import DiffphongError
 from diffphong.validate import MAX_IMAGE_SIDE, check_image, check_image_size
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+sys.path.insert(0, os.path.dirname(__file__))
 import scenes  # noqa: E402
 
 
