@@ -34,13 +34,12 @@ def peer_sphere(subdivisions: int = 5, width: int = 256, height: int = 256, *, m
     a 45 degree field of view, point lights."""
     import jax.numpy as jnp
 
-    from diffphong import (Camera, Light, Material, Mesh, Raster, Scene, SceneObject,
-                           StaticArray)
+    from diffphong import Camera, Light, Material, Mesh, Raster, Scene, SceneObject
 
     v, f = sphere_mesh(subdivisions) if mesh is None else mesh
     dt = jnp.result_type(float)
     a = lambda x: jnp.asarray(x, dt)
-    obj = SceneObject(mesh=Mesh(vertices=a(v), normals=None, faces=StaticArray(f)),
+    obj = SceneObject(mesh=Mesh(vertices=a(v), normals=None, faces=f),
                       material=Material(ambient=a([0.1] * 3), diffuse=a([0.7, 0.5, 0.3]),
                                         specular=a([specular] * 3), shininess=a(20.0)))
     positions = [[2.0, 2.0, 3.0], [-2.5, 1.0, 2.0], [0.5, -2.0, 3.0], [1.5, 3.0, -1.0]]

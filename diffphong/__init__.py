@@ -7,6 +7,9 @@ Importing it loads neither of them, and changes nothing process-wide.
 - Scenes: `load_scene`, `save_scene`, `scene_from_dict`, `scene_to_dict`, the pytrees
   `Scene`, `Camera`, `Light`, `Material`, `Mesh`, `SceneObject`, `Raster`,
   `Attenuation`.
+- Size classes (`sizes`): meshes are data, padded to powers of two; one program per class.
+  `pad_scene`, `stack_scenes` (scenes of different meshes -> one batched Scene for
+  `jax.vmap`), `mesh_classes`, `size_class`.
 - Rendering: `render`; its halves `rasterize` (-> `Fragments`) and `shade_fragments`.
 - Stages as traceable functions, for programs of one's own (the fitter's): `scene_geometry`
   (-> `Geometry`, world frame), `rasterize_geometry` (-> `Fragments`, `RasterStats`),
@@ -32,18 +35,19 @@ from .render import (canonicalize, capacity_key, grow_until_fits, rasterize, ras
                      render, render_with_capacities, reserve_capacities, shade_and_blend,
                      shade_fragments)
 from .scene import (FREE_NAMES, Attenuation, Camera, Light, Material, Mesh, Raster, Scene,
-                    SceneObject, StaticArray, load_scene, save_scene, scene_from_dict,
+                    SceneObject, load_scene, save_scene, scene_from_dict,
                     scene_to_dict)
 from .shading import Geometry, phong, scene_geometry
+from .sizes import mesh_classes, pad_scene, size_class, stack_scenes
 
 __all__ = [
     "Attenuation", "Camera", "Capacities", "DiffphongError", "FREE_NAMES", "Fragments", "Geometry",
     "GradcheckReport", "Light", "Material", "Mesh", "Raster", "RasterStats", "Scene",
-    "SceneObject", "StaticArray", "caches", "canonicalize", "capacity_key", "clear_caches",
+    "SceneObject", "caches", "canonicalize", "capacity_key", "clear_caches",
     "counted_capacities", "enable_compile_cache", "gradcheck", "grow_until_fits",
-    "keep_freed_memory", "load_scene", "phong", "rasterize", "rasterize_geometry",
+    "keep_freed_memory", "load_scene", "mesh_classes", "pad_scene", "phong", "rasterize", "rasterize_geometry",
     "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize",
     "save_scene", "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
-    "shade_fragments", "view_direction", "write_image",
+    "shade_fragments", "size_class", "stack_scenes", "view_direction", "write_image",
 ]
 __version__ = "0.1.0"

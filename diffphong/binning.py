@@ -14,6 +14,8 @@ Frames: "view" is x along r, y along u and depth along the camera's forward axis
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .clip import clip_faces
@@ -35,7 +37,7 @@ def host_views(scene: Scene):
     u = np.cross(r, f)
     for obj in scene.objects:
         d = np.asarray(obj.mesh.vertices, np.float64) - eye
-        yield np.stack([d @ r, d @ u, d @ f], -1)[obj.mesh.faces.array]
+        yield np.stack([d @ r, d @ u, d @ f], -1)[np.asarray(obj.mesh.faces)]
 
 
 def crossing_faces(views, near: float, far: float) -> int:
@@ -58,16 +60,33 @@ def crosses_near_or_far(scene: Scene) -> bool:
     return crossing_faces(host_views(scene), float(scene.camera.near), float(scene.camera.far)) > 0
 
 
-def counted_capacities(scene: Scene) -> Capacities:
+def real_faces(scene: Scene) -> int:
+    """Faces of a concrete scene that are not padding (`sizes`: indices (0, 0, 0))."""
+    return sum(int(np.any(np.asarray(o.mesh.faces) != 0, axis=-1).sum()) for o in scene.objects)
+
+
+def counted_capacities(scene: Scene, whole_class: bool = True,
+                       needs: RasterStats | None = None) -> Capacities:
     """The binning capacities of a concrete scene, counted on the host (`binning_needs`,
     with `capacities_for`'s headroom; clipping on if a face crosses the near or far plane).
-    From the count alone, not floored by a guess: the sort and the prefix sums cost what
-    the capacity is (the 256x256 hard frame, 20,480 faces: 16,384 pairs instead of 32,768,
-    4-7% faster). The one place, with `binning_needs`, where a mode's tile is chosen for a
-    scene."""
+    With `whole_class`, the counts are first scaled by the faces of the scene's size
+    classes over its real faces (`sizes`): the capacities are then sized for a mesh that
+    fills its class, so that another mesh of the class (which shares the program) fits
+    them. Otherwise from the count alone, not floored by a guess: the sort and the prefix
+    sums cost what the capacity is (the 256x256 hard frame, 20,480 faces: 16,384 pairs
+    instead of 32,768, 4-7% faster). The one place, with `binning_needs`, where a mode's
+    tile is chosen for a scene. `needs`: `binning_needs(scene)`, where the caller has it."""
+    from .sizes import MIN_FACES, size_class
+
     soft = scene.raster.mode == "soft"
     k = scene.raster.faces_per_pixel if soft else 1
-    return capacities_for(binning_needs(scene), Capacities(1, 1, tile_for(soft), clip=False), k)
+    needs = binning_needs(scene) if needs is None else needs
+    if whole_class:
+        fill = sum(size_class(o.mesh.faces.shape[-2], MIN_FACES) for o in scene.objects)
+        scale = fill / max(1, real_faces(scene))
+        needs = needs._replace(pairs_needed=int(math.ceil(needs.pairs_needed * scale)),
+                               per_tile_needed=int(math.ceil(needs.per_tile_needed * scale)))
+    return capacities_for(needs, Capacities(1, 1, tile_for(soft), clip=False), k)
 
 
 def binning_needs(scene: Scene) -> RasterStats:

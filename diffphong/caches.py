@@ -17,9 +17,10 @@ What each holds, and its key:
   sharded solver.
 - `LEAF_SLOTS`: per (parameter layout, scene structure), where the free leaves sit among a
   scene's flat leaves (`fitting.fit_batch` writes its results into many scenes at once).
-- `COMPILE_SPANS`: (start, end) of every trace, lowering and backend compile JAX reported
-  since the fitter started listening (`fitting.fitter.listen_for_compiles`): a fit's
-  `compile_seconds` is their union over its run.
+- `COMPILE_SPANS`: (start, end, event) of every trace, lowering and backend compile JAX
+  reported since something started listening (`listen_for_compiles`: a fit, the command
+  line): a fit's `compile_seconds` is their union over its run, and
+  `backend_compiles_since` counts the programs XLA compiled.
 
 Nothing else in diffphong or fitting keeps state between calls, apart from what JAX itself
 caches (its jit caches and, where enabled, its persistent compilation cache on disk).
@@ -32,7 +33,8 @@ import os
 from collections import Counter
 
 __all__ = ["CAPACITIES", "COMPILED", "COMPILE_SPANS", "LEAF_SLOTS", "PROGRAMS", "PROGRAM_STATS",
-           "RESERVED", "TRACE_COUNTS", "clear_caches", "enable_compile_cache"]
+           "RESERVED", "TRACE_COUNTS", "backend_compiles_since", "clear_caches",
+           "compile_seconds_since", "enable_compile_cache", "listen_for_compiles"]
 
 CAPACITIES: dict = {}
 RESERVED: dict = {}
@@ -42,7 +44,61 @@ PROGRAM_STATS: Counter = Counter(stored=0, loaded=0, unusable=0)
 COMPILED: dict = {}
 LEAF_SLOTS: dict = {}
 COMPILE_SPANS: list = []
-COMPILE_LISTENING: list = []  # [True] once the fitter's listener is registered (it stays)
+COMPILE_LISTENING: list = []  # [True] once the listener is registered (it stays)
+#: JAX's monitoring events of a compilation (jax.monitoring duration events)
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration", BACKEND_COMPILE)
+
+
+CACHE_HIT = "/jax/compilation_cache/cache_hits"
+
+
+def _record_span(event, start, end, **kwargs):
+    if event in COMPILE_EVENTS:
+        COMPILE_SPANS.append((start, end, event))
+
+
+def _record_event(event, **kwargs):
+    if event == CACHE_HIT:  # inside a backend-compile span: the program came from the disk
+        import time
+
+        COMPILE_SPANS.append((time.time(), time.time(), event))
+
+
+def listen_for_compiles() -> None:
+    """Starts recording JAX's compile spans (`COMPILE_SPANS`), once per process. Called by
+    whatever reports compile time (a fit, the command line), never at import."""
+    if not COMPILE_LISTENING:
+        import jax
+
+        jax.monitoring.register_event_time_span_listener(_record_span)
+        jax.monitoring.register_event_listener(_record_event)
+        COMPILE_LISTENING.append(True)
+
+
+def compile_seconds_since(t0: float) -> float:
+    """Seconds (wall clock, overlaps merged) that JAX spent tracing, lowering and compiling
+    since time.time() was t0 (with `listen_for_compiles` on)."""
+    spans = sorted((max(a, t0), b) for a, b, event in COMPILE_SPANS
+                   if b > t0 and event != CACHE_HIT)
+    total, cur_a, cur_b = 0.0, None, None
+    for a, b in spans:
+        if cur_b is None or a > cur_b:
+            total += 0.0 if cur_b is None else cur_b - cur_a
+            cur_a, cur_b = a, b
+        else:
+            cur_b = max(cur_b, b)
+    return total + (0.0 if cur_b is None else cur_b - cur_a)
+
+
+def backend_compiles_since(t0: float) -> tuple[int, int]:
+    """(compiled, from the disk): how many programs XLA compiled, and how many of those it
+    asked for it found in its persistent cache instead, since time.time() was t0 (with
+    `listen_for_compiles` on)."""
+    asked = sum(1 for a, _, event in COMPILE_SPANS if event == BACKEND_COMPILE and a >= t0)
+    hits = sum(1 for a, _, event in COMPILE_SPANS if event == CACHE_HIT and a >= t0)
+    return asked - hits, hits
 
 
 def clear_caches(jax_caches: bool = False) -> None:

@@ -196,7 +196,8 @@ def _masked_objective(scene: Scene, mask: Array, image0: Array, loss) -> Array:
 
 @eqx.filter_jit
 def _grad(scene: Scene, mask: Array, image0: Array, loss) -> Scene:
-    return jax.grad(_masked_objective)(scene, mask, image0, loss)
+    # allow_int: the face indices are integer leaves; they get no gradient (float0)
+    return jax.grad(_masked_objective, allow_int=True)(scene, mask, image0, loss)
 
 
 @eqx.filter_jit
@@ -213,6 +214,13 @@ def _selection(scene: Scene) -> np.ndarray:
     n, k = scene.raster.supersampling, ids.shape[-1]
     return ids.reshape(scene.height, n, scene.width, n, k).transpose(0, 2, 1, 3, 4).reshape(
         scene.height, scene.width, n * n * k)
+
+
+def _zero_tangent(x):
+    """A zero tangent for a leaf: float0 for an integer leaf (face indices), as JAX wants."""
+    if eqx.is_inexact_array(x):
+        return jnp.zeros_like(x)
+    return np.zeros(np.shape(x), jax.dtypes.float0)
 
 
 def _to_float64(scene: Scene) -> Scene:
@@ -273,7 +281,7 @@ def gradcheck(scene: Scene, *, loss: Callable[[Array], Array] | None = None,
     full = jnp.ones((scene.height, scene.width), bool)
     grad = _grad(scene, full, image0, loss) if mode != "forward" or any(
         np.size(p.get(scene)) > max_elements for p in chosen) else None
-    zero = jax.tree_util.tree_map(jnp.zeros_like, scene)
+    zero = jax.tree_util.tree_map(_zero_tangent, scene)
     select0 = None
     rng = np.random.default_rng(seed)
     value = lambda img, mask: float(loss(jnp.where(mask[..., None], img, image0)))

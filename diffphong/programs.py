@@ -14,8 +14,9 @@ The key holds:
 - the versions of jax, jaxlib, equinox and numpy;
 - the backend and its device kind;
 - JAX's configuration, except the options that only log or cache;
-- the pytree structure with every static field (face indices by content digest);
-- the shape and dtype of every array leaf;
+- the pytree structure with every static field;
+- the shape and dtype of every array leaf (face indices are leaves: a mesh of another
+  connectivity in the same size class is the same program);
 - the static arguments (the binning capacities).
 
 A structure that holds a static value this module cannot put into a key exactly (any type
@@ -27,12 +28,19 @@ concrete calls: under an outer `jit`, `grad` or `vmap` the caller traces the ren
 The files are `<JAX cache folder>/diffphong-programs/<entry>-<digest>.jaxexport`. Each
 holds its full key ahead of the program, and is checked against it on load. A file that
 does not load (truncated, another version) is treated as absent and replaced.
+
+Meshes are data (`sizes`): every mesh of a size class has the same key but for the binning
+capacities, which follow what the mesh covers on screen. Beside the programs,
+`<entry>-<digest>.capacities.json` lists, per key without the capacities, the capacities
+stored programs were made for; `stored_capacities` reads it, and `render` runs a stored
+program whose capacities fit a new mesh of the class instead of compiling its own.
 """
 
 from __future__ import annotations
 
 import enum
 import hashlib
+import json
 import os
 import struct
 import sys
@@ -44,10 +52,11 @@ import numpy as np
 from .caches import PROGRAM_STATS, PROGRAMS
 from .environment import flag
 
-__all__ = ["enabled", "folder", "run"]
+__all__ = ["enabled", "folder", "run", "stored_capacities"]
 
 _MAGIC = b"diffphong-program\x00"
 _SUFFIX = ".jaxexport"
+_INDEX_SUFFIX = ".capacities.json"
 _LOCK = threading.Lock()
 _ENVIRONMENT: list = []  # the process-wide part of the key, computed once
 # configuration options that only log, dump, cache or time out: they never change a program
@@ -70,14 +79,12 @@ def folder() -> str:
 def _canon(x):
     """`x` as nested tuples of str/int/float/bool/None whose repr tells apart every two values
     that could trace differently; raises Uncacheable for a type not listed here."""
-    from .scene import MeshPath, StaticArray
+    from .scene import MeshPath
 
     if x is None or isinstance(x, (bool, int, float, str, bytes)) and not isinstance(x, MeshPath):
         return (type(x).__name__, x)
     if isinstance(x, MeshPath):  # file-name metadata; all MeshPaths are equal in a structure
         return ("MeshPath",)
-    if isinstance(x, StaticArray):
-        return ("StaticArray",) + tuple(x._key)
     if isinstance(x, np.ndarray):
         return ("ndarray", x.shape, str(x.dtype),
                 hashlib.blake2b(np.ascontiguousarray(x).tobytes(), digest_size=16).hexdigest())
@@ -193,17 +200,73 @@ def _write(path: str, header: bytes, payload: bytes) -> None:
         pass
 
 
+def _keys(entry, arrays, statics, where, treedef, extra=None):
+    """The key of a program (with `extra`, the static arguments), or of its structure alone
+    (extra None: the key of the capacity index). Raises Uncacheable."""
+    key = (("entry", entry), _environment(), ("config", _config()),
+           ("tree", _canon_tree(treedef)), ("array leaves", where),
+           ("statics", tuple(_canon(s) for s in statics)),
+           ("arrays", tuple((a.shape, str(a.dtype), bool(a.weak_type)) for a in arrays)))
+    return key if extra is None else key + (("extra", tuple(_canon(e) for e in extra)),)
+
+
+def _path(entry: str, header: bytes, suffix: str = _SUFFIX) -> str:
+    return os.path.join(folder(), f"{entry}-{hashlib.sha256(header).hexdigest()[:32]}{suffix}")
+
+
+def _index_path(entry, arrays, statics, where, treedef) -> tuple[str, str]:
+    header = repr(_keys(entry, arrays, statics, where, treedef))
+    return _path(entry, header.encode(), _INDEX_SUFFIX), header
+
+
+def _read_index(path: str, header: str) -> list:
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+        return [tuple(c) for c in data["capacities"]] if data.get("key") == header else []
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def _add_to_index(entry, arrays, statics, where, treedef, caps) -> None:
+    """Records that a program of this structure is stored for the capacities `caps`, so
+    that a later process can choose it for another mesh of the class (`stored_capacities`)."""
+    from .atomic import atomic_write_json
+
+    try:
+        path, header = _index_path(entry, arrays, statics, where, treedef)
+        known = _read_index(path, header)
+        row = [caps.pairs, caps.per_tile, caps.tile, caps.clip]
+        if tuple(row) not in known:
+            atomic_write_json(path, {"key": header, "capacities": [list(c) for c in known] + [row]})
+    except Exception:  # noqa: BLE001 - a read-only or full cache folder: no index
+        pass
+
+
+def stored_capacities(entry: str, scene) -> list:
+    """The binning capacities (`raster.Capacities`) for which a program of `entry` with the
+    structure and leaf shapes of the concrete, canonical `scene` is stored: another mesh of
+    the class that fits one of them runs that program, with no compilation."""
+    from .raster import Capacities
+
+    if not enabled():
+        return []
+    arrays, statics, where, treedef = _split(scene)
+    try:
+        path, header = _index_path(entry, arrays, statics, where, treedef)
+    except Uncacheable:
+        return []
+    return [Capacities(int(p), int(t), int(tile), bool(clip))
+            for p, t, tile, clip in _read_index(path, header)]
+
+
 def _load_or_export(entry, impl, arrays, statics, where, treedef, extra):
     try:
-        key = (("entry", entry), _environment(), ("config", _config()),
-               ("tree", _canon_tree(treedef)), ("array leaves", where),
-               ("statics", tuple(_canon(s) for s in statics)),
-               ("arrays", tuple((a.shape, str(a.dtype), bool(a.weak_type)) for a in arrays)),
-               ("extra", tuple(_canon(e) for e in extra)))
+        key = _keys(entry, arrays, statics, where, treedef, extra)
     except Uncacheable:
         return None
     header = repr(key).encode()
-    path = os.path.join(folder(), f"{entry}-{hashlib.sha256(header).hexdigest()[:32]}{_SUFFIX}")
+    path = _path(entry, header)
     exported = _read(path, header)
     if exported is not None:
         PROGRAM_STATS["loaded"] += 1
@@ -221,6 +284,8 @@ def _load_or_export(entry, impl, arrays, statics, where, treedef, extra):
     except Exception:  # noqa: BLE001 - not exportable: the ordinary path traces it (and raises
         return None    # there whatever error tracing raises)
     _write(path, header, bytes(payload))
+    if len(extra) == 1 and type(extra[0]).__name__ == "Capacities":
+        _add_to_index(entry, arrays, statics, where, treedef, extra[0])
     return jax.jit(exported.call)
 
 

@@ -25,6 +25,7 @@ from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_fo
                      default_capacities, rasterize_pieces, tile_for, triangle_area2)
 from .scene import Scene
 from .shading import Geometry, scene_geometry, shade
+from .sizes import pad_scene
 
 __all__ = ["canonicalize", "capacity_key", "grow_until_fits", "rasterize", "rasterize_geometry",
            "render", "render_with_capacities", "reserve_capacities", "shade_and_blend",
@@ -134,8 +135,11 @@ def _is_traced(scene: Scene) -> bool:
 
 
 def capacity_key(scene: Scene):
-    """The key of `caches.CAPACITIES` for a (canonical) scene: its pytree structure."""
-    return jax.tree_util.tree_structure(scene)
+    """The key of `caches.CAPACITIES` for a scene: the pytree structure and the leaf shapes
+    of the scene padded to its size classes (`sizes.pad_scene`), so meshes of one class
+    share their capacities as they share their program."""
+    leaves, treedef = jax.tree_util.tree_flatten(pad_scene(scene))
+    return treedef, tuple(np.shape(x) for x in leaves)
 
 
 def grow_until_fits(call, caps: Capacities, k: int, key=None):
@@ -155,8 +159,9 @@ def grow_until_fits(call, caps: Capacities, k: int, key=None):
 
 
 def _run_binned(fn, scene: Scene, capacities: Capacities | None):
-    """Runs fn(scene, caps) -> (out, stats), growing capacities until nothing overflows."""
-    scene = canonicalize(scene)
+    """Runs fn(scene, caps) -> (out, stats) on `scene` padded to its size classes, growing
+    capacities until nothing overflows."""
+    scene = canonicalize(pad_scene(scene))
     key = capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
     caps = capacities or CAPACITIES.get(key)
@@ -164,7 +169,12 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         caps = default_capacities(3 * scene.num_faces, k, True,
                                   tile_for(scene.raster.mode == "soft"))
     elif caps is None:
-        caps = counted_capacities(scene)
+        needs = binning_needs(scene)
+        caps = counted_capacities(scene, needs=needs)
+        if fn is _render_program:  # a stored program of the class that fits: no compile
+            stored = [c for c in programs.stored_capacities("render", scene)
+                      if not bool(needs.overflow(c)) and c.tile == caps.tile]
+            caps = min(stored, key=lambda c: (c.pairs, c.per_tile, c.clip), default=caps)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -182,7 +192,8 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     multiplies them by `factor`, for traced renders whose geometry moves (a camera or vertex
     fit): under a transformation they cannot grow, and an overflow stops with an error.
     Returns the capacities now cached for the structure."""
-    key = capacity_key(canonicalize(scene))
+    scene = canonicalize(pad_scene(scene))
+    key = capacity_key(scene)
     reserved = RESERVED.get(key)
     if reserved is not None and CAPACITIES.get(key) == reserved \
             and not bool(binning_needs(scene).overflow(reserved)):
@@ -215,4 +226,4 @@ def rasterize(scene: Scene, capacities: Capacities | None = None) -> Fragments:
 def shade_fragments(scene: Scene, fragments: Fragments) -> Float[Array, "H W 3"]:
     """Shades and blends precomputed fragments: exact when the geometry and camera are those
     the fragments were rasterized with (materials, lights, k, background may differ)."""
-    return _shade_jit(canonicalize(scene), fragments)
+    return _shade_jit(canonicalize(pad_scene(scene)), fragments)

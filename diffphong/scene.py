@@ -1,22 +1,25 @@
 """Scene pytrees, and loading and saving the JSON scene format of SCENE_FORMAT.md.
 
 Every floating-point number of a scene file is an array leaf of `Scene`, so `jax.grad`
-reaches all of them and changing a value never recompiles. What fixes array shapes or code
-paths (image size, projection, shading, raster mode, faces per pixel, mesh connectivity) is
-static: it is part of the pytree structure, so a change there is a new compiled function.
+reaches all of them and changing a value never recompiles. A mesh's face indices are integer
+array leaves too (data, not structure): meshes of one size class (`diffphong.sizes`) share one
+compiled program, and `jax.grad(..., allow_int=True)` or `equinox.filter_grad` over a whole
+Scene gives them no gradient. What fixes code paths (image size, projection, shading, raster
+mode, faces per pixel) is static: it is part of the pytree structure, so a change there is a
+new compiled function.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from .errors import DiffphongError
 from .validate import (ATTENUATION_KEYS, CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS,
@@ -31,27 +34,17 @@ FREE_NAMES = ("ambient", "diffuse", "specular", "shininess", "attenuation_k",
               "light_position", "light_intensity", "ambient_light")
 
 
-class StaticArray:
-    """A read-only NumPy array that is hashable, so that it can live in a pytree's structure.
-
-    Face indices are integers: as leaves they would break `jax.grad` over a whole Scene, and a
-    different mesh is a different compiled function anyway.
-    """
-
-    def __init__(self, array):
-        self.array = np.array(array)
-        self.array.flags.writeable = False
-        digest = hashlib.blake2b(self.array.tobytes(), digest_size=16).hexdigest()
-        self._key = (self.array.shape, str(self.array.dtype), digest)
-
-    def __hash__(self):
-        return hash(self._key)
-
-    def __eq__(self, other):
-        return isinstance(other, StaticArray) and self._key == other._key
-
-    def __repr__(self):
-        return f"StaticArray(shape={self.array.shape}, dtype={self.array.dtype})"
+def _face_indices(faces):
+    """Face indices as an (F, 3) int32 array leaf: a JAX array (traced or batched) is kept as
+    it is, anything else becomes a NumPy int32 array (host-side counts need no transfer)."""
+    if isinstance(faces, jax.Array):
+        if not jnp.issubdtype(faces.dtype, jnp.integer):
+            raise DiffphongError(f"mesh faces: integer vertex indices are needed, got {faces.dtype}")
+        return faces
+    array = np.asarray(faces)
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        raise DiffphongError(f"mesh faces: integer vertex indices are needed, got {array.dtype}")
+    return array.astype(np.int32, copy=False)
 
 
 def _float(x) -> Array:
@@ -89,15 +82,17 @@ class MeshPath(str):
 
 class Mesh(eqx.Module):
     """Triangle mesh in world space. `normals` is None where the file has none (they are then
-    computed from the vertices at render time, so they follow vertex gradients)."""
+    computed from the vertices at render time, so they follow vertex gradients). `faces`
+    holds int32 vertex indices, an array leaf (no gradient): a mesh of other connectivity
+    but the same size class is the same compiled program (`diffphong.sizes`)."""
     vertices: Float[Array, "V 3"]
     normals: Float[Array, "V 3"] | None
-    faces: StaticArray = eqx.field(static=True)
+    faces: Int[Array, "F 3"] = eqx.field(converter=_face_indices)
     path: MeshPath = eqx.field(static=True, default=MeshPath(""), converter=MeshPath)
 
     @property
     def num_faces(self) -> int:
-        return int(self.faces.array.shape[0])
+        return int(self.faces.shape[-2])
 
 
 class SceneObject(eqx.Module):
@@ -352,7 +347,7 @@ def _object_from_dict(f: Fields, obj: dict, field: str, base: str) -> SceneObjec
         raise DiffphongError(f"{f.path}: {field}.mesh: {exc}") from None
     mesh = Mesh(vertices=_float(data.vertices),
                 normals=None if data.normals is None else _float(data.normals),
-                faces=StaticArray(np.asarray(data.faces, np.int32)), path=os.path.abspath(full))
+                faces=np.asarray(data.faces, np.int32), path=os.path.abspath(full))
     return SceneObject(mesh=mesh, material=material)
 
 

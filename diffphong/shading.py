@@ -26,7 +26,8 @@ MIN_DISTANCE = 1e-6
 
 
 class Geometry(eqx.Module):
-    """The scene's meshes concatenated (world space). Index arrays are constants, no gradient."""
+    """The scene's meshes concatenated (world space). Index arrays carry no gradient; the
+    object ids follow from the meshes' (padded) sizes, so they are constants of a size class."""
     vertices: Float[Array, "V 3"]
     vertex_normals: Float[Array, "V 3"]
     faces: Int[Array, "F 3"]
@@ -51,12 +52,12 @@ def scene_geometry(scene: Scene) -> Geometry:
     offset = 0
     for i, obj in enumerate(scene.objects):
         mesh = obj.mesh
-        f = jnp.asarray(mesh.faces.array, jnp.int32)
+        f = jnp.asarray(mesh.faces, jnp.int32)
         n = mesh.normals if mesh.normals is not None else computed_vertex_normals(mesh.vertices, f)
         verts.append(mesh.vertices)
         normals.append(safe_normalize(n))
         faces.append(f + offset)
-        face_obj.append(np.full(mesh.faces.array.shape[0], i, np.int32))
+        face_obj.append(np.full(mesh.faces.shape[0], i, np.int32))
         vert_obj.append(np.full(mesh.vertices.shape[0], i, np.int32))
         offset += mesh.vertices.shape[0]
     return Geometry(vertices=jnp.concatenate(verts), vertex_normals=jnp.concatenate(normals),

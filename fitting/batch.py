@@ -37,7 +37,8 @@ from .solve import SOLVERS, SolverConfig, solve_problem
 from .uncertainty import TOLERANCE, residuals_and_jacobian
 
 __all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch",
-           "padded_to", "prepare_problems", "problem_mesh", "solve_prepared"]
+           "padded_to", "prepare_problems", "problem_mesh", "program_counts", "programs_since",
+           "solve_prepared"]
 
 AXIS = "problems"
 
@@ -81,6 +82,7 @@ def _compiled(mesh: Mesh, config: SolverConfig, problems, theta0):
     # (jax 0.10.1, lineax 0.1), which optimistix's solvers use
     fn = jax.jit(body, in_shardings=(sharding, sharding), out_shardings=sharding)
     compiled = fn.lower(problems, theta0).compile()
+    caches.TRACE_COUNTS["fit_batch_solve"] += 1
     caches.COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
 
@@ -165,8 +167,23 @@ def fit_batch(scenes: Sequence[Scene], targets: Sequence, free, *, solver: str =
     start = time.perf_counter()
     config = _config(solver, max_steps, rtol, atol, linear_init)
     mesh = problem_mesh() if mesh is None else mesh
+    before = program_counts()
     prepared = prepare_problems(scenes, targets, free, masks=masks, weights=weights, names=names,
                                 progress=None)
     out, compile_seconds = solve_prepared(prepared, config, mesh, batch_size=batch_size,
                                           progress=progress)
-    return finish(prepared, out, config, time.perf_counter() - start, compile_seconds, tol)
+    return finish(prepared, out, config, time.perf_counter() - start, compile_seconds, tol,
+                  programs_since(before, prepared))
+
+
+def program_counts() -> tuple[int, int]:
+    """How many rasterizing and solving programs fit_batch has traced in this process."""
+    return (caches.TRACE_COUNTS["fit_batch_rasterize"], caches.TRACE_COUNTS["fit_batch_solve"])
+
+
+def programs_since(before: tuple[int, int], prepared: Prepared) -> dict[str, int]:
+    """`FitResult.programs` of a batch: its size classes, and the programs it compiled
+    since `program_counts()` was `before`."""
+    now = program_counts()
+    return {"size_classes": prepared.classes, "rasterize": now[0] - before[0],
+            "solve": now[1] - before[1]}

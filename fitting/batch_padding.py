@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from diffphong import DiffphongError, Fragments, Geometry, Scene, SceneObject, StaticArray
+from diffphong import DiffphongError, Fragments, Geometry, Scene, SceneObject
 from diffphong import Mesh as SceneMesh
 
 from .objective import Problem, View
@@ -58,7 +58,7 @@ def pad(x, shape, value=0):
 
 def _placeholder_mesh(dtype, batch: tuple = ()) -> SceneMesh:
     return SceneMesh(vertices=np.zeros(batch + (1, 3), dtype), normals=None,
-                     faces=StaticArray(np.zeros((1, 3), np.int32)))
+                     faces=np.zeros(batch + (1, 3), np.int32))
 
 
 def without_meshes(scene: Scene, shapes: Shapes, batch: tuple = ()) -> Scene:

@@ -19,7 +19,8 @@ import jax
 import numpy as np
 
 from diffphong import (Capacities, DiffphongError, Scene, canonicalize, capacity_key, caches,
-                       counted_capacities, grow_until_fits, rasterize_geometry, scene_geometry)
+                       counted_capacities, grow_until_fits, pad_scene, rasterize_geometry,
+                       scene_geometry)
 
 from .batch_padding import (Shapes, check_structures, padded, padded_stack, real_rows,
                             shapes_of, stack, without_meshes)
@@ -33,8 +34,9 @@ __all__ = ["Prepared", "padded_to", "prepare_problems", "rasterize_group", "stac
 class Prepared(NamedTuple):
     """Problems ready for `solve_prepared`: `problems` and `theta0` padded and stacked (host
     arrays, leading axis N) to `shapes`; per problem the `scenes` given, its own entries of
-    the padded residual vector (`rows`: a slice or indices), and `counts` (pixel values with
-    non-zero weight)."""
+    the padded residual vector (`rows`: a slice or indices), `counts` (pixel values with
+    non-zero weight), and `classes`: the groups of problems rasterized together (meshes of
+    one size class, `diffphong.sizes`; 0 where problems were built one by one)."""
     problems: Problem
     theta0: np.ndarray
     layout: Layout
@@ -42,6 +44,7 @@ class Prepared(NamedTuple):
     scenes: list
     rows: list
     counts: list
+    classes: int = 0
 
 
 def stack_scenes(scenes: Sequence[Scene]) -> Scene:
@@ -63,6 +66,8 @@ def _raster_pixels(scenes: Scene, caps: Capacities):
     """Per problem of a stacked group (one compiled call): the first fragment's validity,
     world point, unit normal, view direction and object index per pixel, and what the
     binning stage needed."""
+    caches.TRACE_COUNTS["fit_batch_rasterize"] += 1
+
     def one(scene):
         fragments, stats = rasterize_geometry(scene, scene_geometry(scene), caps)
         return (fragments.valid[..., 0],) + pixel_arrays(scene, fragments), stats
@@ -70,7 +75,8 @@ def _raster_pixels(scenes: Scene, caps: Capacities):
 
 
 def rasterize_group(scenes: Sequence[Scene]):
-    """`_raster_pixels` of a group of scenes of one structure and mesh size. The binning
+    """`_raster_pixels` of a group of scenes of one structure and leaf shapes (meshes padded
+    to one size class: `diffphong.pad_scene`). The binning
     capacities start from those cached for the structure (`caches.CAPACITIES`, shared with
     `diffphong.render`) or from what the group's first scene needs, and are grown by the
     renderer's own loop until no problem of the group overflows."""
@@ -109,6 +115,8 @@ def batchable(scenes: Sequence[Scene], layout: Layout) -> bool:
 
 
 def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | None) -> tuple:
+    # meshes padded to their size classes: one rasterizing program per class, not per mesh
+    scenes = [canonicalize(pad_scene(s)) for s in scenes]
     groups: dict = {}
     for i, s in enumerate(scenes):
         groups.setdefault(_group_key(s), []).append(i)
@@ -139,7 +147,7 @@ def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | N
     scene = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[order], *placeholders)
     problems = Problem(scenes=(scene,), views=(view,), layout=layout)
     rows = [slice(0, 3 * int(c)) for c in pixels]
-    return problems, common, rows
+    return problems, common, rows, len(groups)
 
 
 def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=None,
@@ -179,11 +187,12 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
         theta0.append(np.asarray(to_theta(layout, scene)))
         counts.append(int(np.count_nonzero(sqrt_w[0])))
     if batchable(scenes, layout):
-        problems, common, rows = _prepare_batched(scenes, checked_targets, sqrt_ws, layout,
-                                                  names, shapes)
+        problems, common, rows, classes = _prepare_batched(scenes, checked_targets, sqrt_ws,
+                                                           layout, names, shapes)
         if progress is not None:
             progress(n)
     else:
+        classes = 0
         built = []
         for scene, target, sqrt_w in zip(scenes, checked_targets, sqrt_ws):
             built.append(build_problem([scene], [target], layout, [sqrt_w], samples=False))
@@ -194,7 +203,8 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
             common = common.union(shapes_of(p))
         problems = stack([padded(p, common) for p in built])
         rows = [real_rows(p, common) for p in built]
-    return Prepared(problems, np.stack(theta0), layout, common, list(scenes), rows, counts)
+    return Prepared(problems, np.stack(theta0), layout, common, list(scenes), rows, counts,
+                    classes)
 
 
 def padded_to(prepared: Prepared, shapes: Shapes | None = None) -> Prepared:

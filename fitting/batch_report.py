@@ -29,11 +29,12 @@ def scene_centre(scene: Scene) -> np.ndarray:
 
 
 def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: float,
-           compile_seconds: float, tol: float = TOLERANCE) -> list[FitResult]:
+           compile_seconds: float, tol: float = TOLERANCE,
+           programs: dict[str, int] | None = None) -> list[FitResult]:
     """One FitResult per problem, as `fitting.fit` reports it (identifiability and standard
     errors as `fitting.uncertainty.analyse` gives them, from `analyse_batch` over the whole
     batch). `history` is empty (a batch has no per-step log); wall and compile seconds are
-    those of the whole batch."""
+    those of the whole batch, and so is `programs` (what the batch compiled)."""
     layout = prepared.layout
     n = prepared.theta0.shape[0]
     thetas = np.asarray(out["theta"])
@@ -73,5 +74,5 @@ def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: fl
             identifiability=info["identifiability"], history=[],
             message=result_message(result, config, info), theta=theta, labels=tuple(layout.labels()),
             covariance=info["covariance"],
-            start_residual=math.sqrt(float(out["start_cost"][i]) / count)))
+            start_residual=math.sqrt(float(out["start_cost"][i]) / count), programs=programs))
     return results

@@ -24,6 +24,7 @@ import numpy as np
 from diffphong import DiffphongError, scene_to_dict
 
 from .batch import (Shapes, _config, chunk_size, finish, padded_to, prepare_problems,
+                    program_counts, programs_since,
                     problem_mesh, solve_prepared)
 from .uncertainty import TOLERANCE
 
@@ -119,6 +120,7 @@ def fit_distributed(load: Callable[[int], tuple], n: int, free, *, names: Sequen
     mine = list(shard_of(n))
     names = list(names) if names is not None else [f"problem {i}" for i in range(n)]
     error, prepared = None, None
+    before = program_counts()
     try:
         # a process with nothing to do still takes part in every call, with a filler problem
         indices = mine or [0]
@@ -142,7 +144,8 @@ def fit_distributed(load: Callable[[int], tuple], n: int, free, *, names: Sequen
                                           chunks=-(-longest // size), put=_global_rows,
                                           local=_local_rows, progress=progress)
     wall = time.perf_counter() - start
-    results = finish(prepared, out, config, wall, compile_seconds, tol) if mine else []
+    results = finish(prepared, out, config, wall, compile_seconds, tol,
+                     programs_since(before, prepared)) if mine else []
     records = [dict(record(i, names[i], r), **(annotate(i, r) if annotate else {}))
                for i, r in zip(mine, results)]
     everything = [r for part in gather_json(records) for r in part]

@@ -19,36 +19,9 @@ from .solve import SOLVERS, SolverConfig, multistart_thetas, progress_sink, resu
     solve_problem, solve_starts
 from .uncertainty import TOLERANCE, analyse, residuals_and_jacobian
 
-_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
-                   "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                   "/jax/core/compile/backend_compile_duration")
-
-
-def _record_span(event, start, end, **kwargs):
-    if event in _COMPILE_EVENTS:
-        caches.COMPILE_SPANS.append((start, end))
-
-
-def listen_for_compiles() -> None:
-    """Starts recording JAX's compile spans (`caches.COMPILE_SPANS`), once per process: a
-    fit calls it before it starts, so that importing the fitter changes nothing."""
-    if not caches.COMPILE_LISTENING:
-        jax.monitoring.register_event_time_span_listener(_record_span)
-        caches.COMPILE_LISTENING.append(True)
-
-
-def compile_seconds_since(t0: float) -> float:
-    """Seconds (wall clock, overlaps merged) that JAX spent tracing, lowering and compiling
-    since time.time() was t0: every compilation of the fit, the rasterizer's included."""
-    spans = sorted((max(a, t0), b) for a, b in caches.COMPILE_SPANS if b > t0)
-    total, cur_a, cur_b = 0.0, None, None
-    for a, b in spans:
-        if cur_b is None or a > cur_b:
-            total += 0.0 if cur_b is None else cur_b - cur_a
-            cur_a, cur_b = a, b
-        else:
-            cur_b = max(cur_b, b)
-    return total + (0.0 if cur_b is None else cur_b - cur_a)
+# the renderer's compile listener (kept in diffphong.caches); fit and fit_batch report with it
+listen_for_compiles = caches.listen_for_compiles
+compile_seconds_since = caches.compile_seconds_since
 
 
 def _as_list(x, n: int, what: str) -> list:

@@ -27,7 +27,7 @@ from jaxtyping import Array, Float
 
 from diffphong import (
     DiffphongError, Fragments, Geometry, phong, rasterize, reserve_capacities, safe_normalize,
-    Scene, scene_geometry, shade_and_blend, view_direction)
+    Scene, pad_scene, scene_geometry, shade_and_blend, view_direction)
 
 from .params import LINEAR_FIELDS, Layout, Unit, accessor, apply
 
@@ -276,6 +276,9 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
     """
     views = []
     dtype = jnp.result_type(float)
+    # meshes padded to their size classes: the fragments' face ids index the padded meshes,
+    # and problems of one class are one compiled program
+    scenes = [pad_scene(s) for s in scenes]
     for scene, target, sqrt_w in zip(scenes, targets, sqrt_weights):
         target = np.asarray(target, np.float64)
         sqrt_w = np.asarray(sqrt_w, np.float64)

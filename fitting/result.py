@@ -53,6 +53,9 @@ class FitResult:
         iteration, residual (RMS at the point evaluated), accepted_residual, step (max
         |delta theta|), seconds (since the solve began), theta (accepted point); with
         multistart one dict per start), message (one line in words).
+    programs: for `fit_batch`, what the batch compiled: "size_classes" (groups of problems
+        whose meshes share a size class, `diffphong.sizes`), "rasterize" and "solve"
+        (programs traced and compiled for them; 0 where this process had them already).
     theta, labels, covariance: the unconstrained solution, one label per free number, and
         the covariance of the free numbers in their own units (NaN rows for flagged ones).
     """
@@ -74,6 +77,7 @@ class FitResult:
     covariance: np.ndarray | None = None
     start_residual: float = float("nan")
     solve_seconds: float = float("nan")
+    programs: dict[str, int] | None = None
 
     def report(self) -> dict[str, Any]:
         """The JSON-safe "fit" section: standard errors ("unidentifiable" for flagged
@@ -90,6 +94,7 @@ class FitResult:
             "result": self.result,
             "message": self.message,
             "identifiability": self.identifiability,
+            **({} if self.programs is None else {"programs": self.programs}),
         })
 
 

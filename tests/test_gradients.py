@@ -160,7 +160,7 @@ def test_report_matches_hand_finite_difference(x64, scene_files):
     fd = float(loss(diffphong.render(plus)) - loss(diffphong.render(minus))) / (2 * h)
     row = next(r for r in report.rows if r.parameter == "lights[1].position" and r.element == (2,))
     assert row.finite_difference == pytest.approx(fd, rel=1e-6)
-    grad = jax.grad(lambda s: loss(diffphong.render(s)))(scene)
+    grad = jax.grad(lambda s: loss(diffphong.render(s)), allow_int=True)(scene)
     assert row.reverse == pytest.approx(float(grad.lights[1].position[2]), rel=1e-9)
     assert row.forward == pytest.approx(row.reverse, rel=1e-8)
     assert abs(fd) > 1e-4

@@ -50,5 +50,7 @@ def test_changing_structure_recompiles(scene):
 
 def test_float64_throughout(tmp_path, x64):
     scene = diffphong.load_scene(sphere_scene_file(tmp_path, width=24, height=18))
-    assert all(x.dtype == jnp.float64 for x in jax.tree_util.tree_leaves(scene))
+    leaves = jax.tree_util.tree_leaves(scene)
+    assert all(x.dtype == jnp.float64 for x in leaves if not jnp.issubdtype(x.dtype, jnp.integer))
+    assert all(x.dtype == jnp.int32 for x in leaves if jnp.issubdtype(x.dtype, jnp.integer))
     assert diffphong.render(scene).dtype == jnp.float64

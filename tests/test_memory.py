@@ -29,9 +29,10 @@ SCRIPT = textwrap.dedent("""
     image = jax.block_until_ready(diffphong.render(scene))
     forward = time.perf_counter() - start
     start = time.perf_counter()
-    grad = jax.block_until_ready(jax.grad(lambda s: jnp.sum(diffphong.render(s)))(scene))
+    grad = jax.block_until_ready(jax.grad(lambda s: jnp.sum(diffphong.render(s)), allow_int=True)(scene))
     backward = time.perf_counter() - start
-    finite = all(bool(np.all(np.isfinite(np.asarray(g)))) for g in jax.tree_util.tree_leaves(grad))
+    finite = all(bool(np.all(np.isfinite(np.asarray(g)))) for g in jax.tree_util.tree_leaves(grad)
+                 if g.dtype != jax.dtypes.float0)
     print(json.dumps({"faces": scene.num_faces, "peak_rss_gib": resource.getrusage(
         resource.RUSAGE_SELF).ru_maxrss / 2**20, "forward_s": forward, "backward_s": backward,
         "finite": finite, "drawn": float(np.mean(np.abs(np.asarray(image) -

@@ -202,7 +202,7 @@ def _image_and_grad(scene, caps, weights):
         image = render(s, capacities=caps)
         return jnp.mean((image - 0.5) ** 2) + jnp.sum(weights * image), image
 
-    (value, image), grads = jax.value_and_grad(loss, has_aux=True)(scene)
+    (value, image), grads = jax.value_and_grad(loss, has_aux=True, allow_int=True)(scene)
     return value, image, grads
 
 
@@ -266,7 +266,7 @@ def test_random_scenes_keep_their_structure():
             scene = random_scene(rng, base)
             assert jax.tree_util.tree_structure(scene) == structure
             v = np.asarray(scene.objects[0].mesh.vertices)
-            f = scene.objects[0].mesh.faces.array
+            f = np.asarray(scene.objects[0].mesh.faces)
             area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
             collapsed += bool((area == 0).any())
             light = np.asarray(scene.lights[0].position)

@@ -1,7 +1,9 @@
 """Scene files: defaults of SCENE_FORMAT.md, grey shorthands, relative mesh paths, round trip."""
 
+import dataclasses
 import json
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -40,17 +42,26 @@ def test_mesh_path_is_relative_to_the_scene_file(tmp_path):
     assert scene.objects[0].mesh.vertices.shape == (42, 3)
 
 
-def test_every_float_is_a_leaf(tmp_path):
+def test_every_number_is_a_leaf(tmp_path):
+    """Every float of the file is a float leaf, and the face indices are int32 leaves (data,
+    not structure: another mesh of the same sizes is the same pytree structure)."""
     path = write_scene(tmp_path, scene_dict([("a.obj", material()), ("b.obj", material(0.2))],
                                             lights=[{"position": [1, 2, 3], "intensity": [1, .5, .2]},
                                                     {"position": [-1, 0, 2], "intensity": 0.3}]),
                        {"a.obj": icosphere(1), "b.obj": icosphere(1, center=(1, 0, 0))})
     scene = diffphong.load_scene(path)
     leaves = jax.tree_util.tree_leaves(scene)
-    assert all(np.issubdtype(np.asarray(x).dtype, np.floating) for x in leaves)
+    floats = [x for x in leaves if np.issubdtype(np.asarray(x).dtype, np.floating)]
+    ints = [x for x in leaves if not np.issubdtype(np.asarray(x).dtype, np.floating)]
     # 3 background + camera 3*3+4 + 3 ambient + 2 lights * 6 + k + sigma, gamma
     # + per object (42 * 3 vertices + 3 * 3 + 1)
-    assert sum(np.size(x) for x in leaves) == 3 + 13 + 3 + 12 + 1 + 2 + 2 * (126 + 10)
+    assert sum(np.size(x) for x in floats) == 3 + 13 + 3 + 12 + 1 + 2 + 2 * (126 + 10)
+    assert [np.asarray(x).dtype for x in ints] == [np.int32, np.int32]
+    assert [np.shape(x) for x in ints] == [(80, 3), (80, 3)]
+    assert np.array_equal(np.asarray(ints[0]), np.asarray(ints[1]))
+    other = dataclasses.replace(scene.objects[1].mesh, faces=np.asarray(ints[1])[:, ::-1])
+    flipped = eqx.tree_at(lambda s: s.objects[1].mesh, scene, other)
+    assert jax.tree_util.tree_structure(flipped) == jax.tree_util.tree_structure(scene)
 
 
 def test_save_load_round_trip(tmp_path):

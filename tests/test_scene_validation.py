@@ -181,8 +181,8 @@ def test_degenerate_faces_keep_gradients_finite(tmp_path):
     for mode in ("hard", "soft"):
         s = dataclasses.replace(scene, raster=dataclasses.replace(scene.raster, mode=mode))
         render(s)  # sizes the rasterizer's capacities outside the gradient trace
-        grads = jax.grad(lambda t: jnp.sum(render(t) ** 2))(s)
-        leaves = jax.tree_util.tree_leaves(grads)
+        grads = jax.grad(lambda t: jnp.sum(render(t) ** 2), allow_int=True)(s)
+        leaves = [g for g in jax.tree_util.tree_leaves(grads) if g.dtype != jax.dtypes.float0]
         assert all(np.isfinite(np.asarray(g)).all() for g in leaves), mode
         assert np.abs(np.asarray(grads.objects[0].material.diffuse)).max() > 0
 

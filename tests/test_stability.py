@@ -151,7 +151,7 @@ def _loss(scene, weights):
     return jnp.sum(weights * image), image
 
 
-_value_and_grad = eqx.filter_jit(jax.value_and_grad(_loss, has_aux=True))
+_value_and_grad = eqx.filter_jit(jax.value_and_grad(_loss, has_aux=True, allow_int=True))
 
 
 def _run(path, mode, inputs=None):
@@ -181,13 +181,16 @@ def _run(path, mode, inputs=None):
                 continue
             if x64:
                 treedef = jax.tree_util.tree_structure(scene)
-                case = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, jnp.float64)
-                                                              for x in inputs[name]])
+                case = jax.tree_util.tree_unflatten(
+                    treedef, [jnp.asarray(x, jnp.float64) if np.issubdtype(np.asarray(x).dtype,
+                                                                            np.floating) else x
+                              for x in inputs[name]])
             else:
                 case = change(scene)
             (_, image), grad = _value_and_grad(case, weights)
             out[name] = (np.asarray(image, np.float64),
-                         [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(grad)],
+                         [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(grad)
+                          if eqx.is_inexact_array(x)],
                          [np.asarray(x) for x in jax.tree_util.tree_leaves(case)])
         return out
     finally:

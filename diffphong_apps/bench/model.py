@@ -18,7 +18,7 @@ def _material_light_grad(fn):
         mat, light = params
         scene = eqx.tree_at(lambda s: (s.objects[0].material, s.lights[0]), scene, (mat, light))
         return jnp.sum(fn(scene))
-    grad = eqx.filter_jit(jax.grad(loss))
+    grad = eqx.filter_jit(jax.grad(loss, allow_int=True))
     return lambda scene: grad((scene.objects[0].material, scene.lights[0]), scene)
 
 

@@ -20,6 +20,9 @@ def _rss_mib() -> float:
 
 
 def main(spec: dict) -> dict:
+    if spec.get("family") == "sizes":  # four meshes of one class (bench/sizes.py)
+        from .sizes import _one_process
+        return _one_process(spec["quick"])
     if spec.get("cache_dir"):
         os.environ["DIFFPHONG_CACHE_DIR"] = spec["cache_dir"]
     if "program_cache" in spec:

@@ -21,7 +21,8 @@ def run(args) -> int:
 
     from diffphong.images import write_image
     from diffphong import render
-    from diffphong.caches import TRACE_COUNTS
+    from diffphong.caches import (TRACE_COUNTS, backend_compiles_since, compile_seconds_since,
+                                  listen_for_compiles)
     from diffphong.scene import load_scene
 
     from diffphong.images import EXTENSIONS
@@ -40,13 +41,22 @@ def run(args) -> int:
     scene = dataclasses.replace(scene, **changes) if changes else scene
     if args.mode:
         scene = dataclasses.replace(scene, raster=dataclasses.replace(scene.raster, mode=args.mode))
+    listen_for_compiles()
     traces = TRACE_COUNTS["render"]
-    start = time.perf_counter()
+    t0, start = time.time(), time.perf_counter()
     image = jax.block_until_ready(render(scene))
     seconds = time.perf_counter() - start
-    compiled = TRACE_COUNTS["render"] > traces
+    compiled, loaded = backend_compiles_since(t0)
+    if compiled:
+        how = (f" (including {compile_seconds_since(t0):.2f} s compiling {compiled} "
+               f"program{'s' if compiled > 1 else ''})")
+    elif TRACE_COUNTS["render"] > traces or loaded:
+        how = f" (no compilation: {'traced, ' if TRACE_COUNTS['render'] > traces else ''}" \
+              "program from the persistent cache)"
+    else:
+        how = " (no compilation)"
     write_image(args.output, image)
     print(f"rendered {scene.width}x{scene.height}, {scene.num_faces} faces, {scene.shading} "
-          f"shading, {scene.raster.mode} raster in {seconds:.3f} s"
-          f"{' (including compilation)' if compiled else ''} -> {args.output}", file=sys.stderr)
+          f"shading, {scene.raster.mode} raster in {seconds:.3f} s{how} -> {args.output}",
+          file=sys.stderr)
     return 0
