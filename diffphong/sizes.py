@@ -3,15 +3,24 @@
 A mesh's face indices are array leaves of the Scene, so what a compiled program depends on is
 the shape of its arrays, not their contents. Before a scene reaches a compiled program
 (`render`, `rasterize`, the fitter) every mesh is padded to its class: its vertex and face
-counts rounded up to powers of two (at least `MIN_VERTICES` and `MIN_FACES`). Two scenes
-whose meshes fall in the same classes, with the same image size, modes, number of objects and
-lights, are then the same program, within a process and through the persistent cache.
+counts rounded up to the next of `STEPS_PER_OCTAVE` = 8 steps per power of two (1024, 1152,
+1280, ..., 1920, 2048, 2304, ...; at least `MIN_VERTICES` and `MIN_FACES`), so a mesh is
+padded by less than 12.5%. Two scenes whose meshes fall in the same classes, with the same
+image size, modes, number of objects and lights, are then the same program, within a process
+and through the persistent cache.
+
+Why not powers of two: the work of a frame that follows its faces and vertices (transforms,
+areas, boxes, the binning prefix sums, the vertex normals) is about a third of the 256x256
+hard frame of 20,480 faces on the 2-core machine of BENCHMARKS.md, so padding a mesh just
+above a power of two to the next one (almost twice the faces) cost 1.3-1.9x the unpadded
+frame (measured side by side, `diffphong bench --only sizes`). Eighth-octave classes keep
+that under the 10% that sharing a program is allowed to cost.
 
 The padding is never drawn, never shaded and never in a gradient:
 - a padded face has all three indices 0: zero area, so the rasterizer drops it before
   binning (`raster.MIN_AREA`), and its normal, a cross product of two zero vectors, adds
   exactly zero (with a zero derivative) to the computed vertex normals;
-- padded vertices repeat vertex 0 and no face uses them; padded file normals are zero.
+- padded vertices repeat the last vertex and no face uses them; padded file normals are zero.
 `pad_scene` is differentiable (`jnp.pad`): the gradient of a padded scene's image comes back
 to the user's unpadded arrays. `stack_scenes` pads scenes of different meshes to a common
 class and stacks them into one batched Scene for `jax.vmap`.
@@ -29,18 +38,24 @@ import numpy as np
 from .errors import DiffphongError
 from .scene import Mesh, Scene
 
-__all__ = ["MIN_FACES", "MIN_VERTICES", "mesh_classes", "pad_mesh", "pad_scene", "size_class",
-           "stack_scenes"]
+__all__ = ["MIN_FACES", "MIN_VERTICES", "STEPS_PER_OCTAVE", "mesh_classes", "pad_mesh",
+           "pad_scene", "size_class", "stack_scenes"]
 
 #: the smallest face class: a mesh of fewer faces is padded to this many
 MIN_FACES = 64
 #: the smallest vertex class
 MIN_VERTICES = 64
+#: classes per power of two: a count is rounded up to a multiple of 2^(b - 4) for a count of
+#: b bits (8 steps from 2^(b-1) to 2^b), so the padding is less than 1/8 of the mesh
+STEPS_PER_OCTAVE = 8
 
 
 def size_class(n: int, smallest: int) -> int:
-    """The class of a count: the smallest power of two >= max(n, smallest)."""
-    return 1 << max(0, int(max(n, smallest)) - 1).bit_length()
+    """The class of a count: max(n, smallest) rounded up to the next of STEPS_PER_OCTAVE
+    equal steps between consecutive powers of two."""
+    m = int(max(n, smallest, 1))
+    step = 1 << max(0, m.bit_length() - STEPS_PER_OCTAVE.bit_length())
+    return -(-m // step) * step
 
 
 def mesh_classes(scene: Scene) -> tuple[tuple[int, int], ...]:
@@ -64,7 +79,7 @@ def _pad_rows(x, rows: int, mode: str):
 
 def pad_mesh(mesh: Mesh, vertices: int, faces: int) -> Mesh:
     """`mesh` with `vertices` vertices and `faces` faces (both at least its own counts): the
-    padding is degenerate faces (0, 0, 0), copies of vertex 0 and zero file normals."""
+    padding is degenerate faces (0, 0, 0), copies of the last vertex and zero file normals."""
     v = _pad_rows(mesh.vertices, vertices, "edge")
     n = None if mesh.normals is None else _pad_rows(mesh.normals, vertices, "constant")
     f = _pad_rows(mesh.faces, faces, "constant")

@@ -90,9 +90,25 @@ def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -
     model = np.concatenate([np.ravel(np.asarray(v.target * v.sqrt_weight)) for v in problem.views]) + r
     norm = max(float(np.linalg.norm(model)), 1e-300)
     sigma2 = float(r @ r) / max(n - p, 1)
-    rel = jac_x * _length_scale(problem, layout, theta)
-    _, s, vt = np.linalg.svd(rel, full_matrices=False)
-    return _summary(layout, s, vt, norm, sigma2, jac_x.T @ jac_x, n, tol, jac_x)
+    scale = _length_scale(problem, layout, theta)
+    s, vt, jtj_x = _svd_and_gram(jac_x * scale, scale)
+    return _summary(layout, s, vt, norm, sigma2, jtj_x, n, tol, jac_x)
+
+
+def _svd_and_gram(rel, scale):
+    """Singular values (descending) and right singular vectors (rows) of the relative
+    Jacobian `rel` (..., N, P), and J^T J in the parameters' own units (rel / scale), all
+    from the P x P Gram matrix rel^T rel in float64 (its eigenvalues are the squared
+    singular values): one pass over the tall matrix instead of its SVD (the 256x256 fit's
+    102,588 x 11: 6-7 ms against 90-480 ms for NumPy's SVD on this 2-core machine). The
+    singular values lose accuracy only below sqrt(eps) ~ 1e-8 of the largest, far under
+    the flagging tolerance (TOLERANCE of the model's norm)."""
+    gram = np.swapaxes(rel, -1, -2) @ rel
+    eig, vec = np.linalg.eigh(gram)
+    s = np.sqrt(np.maximum(eig[..., ::-1], 0.0))
+    vt = np.swapaxes(vec[..., ::-1], -1, -2)
+    scale = np.asarray(scale, np.float64)
+    return s, vt, gram / (scale[..., :, None] * scale[..., None, :])
 
 
 def analyse_batch(layout: Layout, thetas, r, jac, models, n_residuals, scales, tol: float = TOLERANCE,
@@ -113,9 +129,8 @@ def analyse_batch(layout: Layout, thetas, r, jac, models, n_residuals, scales, t
     norms = np.maximum(np.sqrt(np.einsum("bn,bn->b", model, model)), 1e-300)
     n = np.asarray(n_residuals)
     sigma2 = np.einsum("bn,bn->b", r, r) / np.maximum(n - p, 1)
-    _, s, vt = np.linalg.svd(jac_x * np.asarray(scales, np.float64)[:, None, :],
-                             full_matrices=False)
-    jtj = np.einsum("bnp,bnq->bpq", jac_x, jac_x)
+    scales = np.asarray(scales, np.float64)
+    s, vt, jtj = _svd_and_gram(jac_x * scales[:, None, :], scales)
     described = _described(layout)
     infos = [_summary(layout, s[i], vt[i], float(norms[i]), float(sigma2[i]), jtj[i], int(n[i]),
                       tol, jac_x[i] if rows is None else jac_x[i][rows[i]], described,

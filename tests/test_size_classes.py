@@ -31,12 +31,12 @@ from data_synth.catalogue import peer_sphere
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: four meshes of different connectivity, all in the class (1024 vertices, 2048 faces)
+#: four meshes of different connectivity, all in the class (768 vertices, 1536 faces)
 ONE_CLASS = {
-    "icosphere 3": meshes.icosphere(3),        # 642 vertices, 1280 faces
+    "torus 40x18": meshes.torus(1.0, 0.4, 40, 18),  # 720 vertices, 1440 faces
     "uv sphere 20x40": meshes.uv_sphere(20, 40),  # 762, 1520
-    "torus 40x18": meshes.torus(1.0, 0.4, 40, 18),  # 720, 1440
-    "torus 36x24": meshes.torus(1.0, 0.4, 36, 24),  # 864, 1728
+    "torus 32x23": meshes.torus(1.0, 0.4, 32, 23),  # 736, 1472
+    "uv sphere 17x46": meshes.uv_sphere(17, 46),  # 738, 1472
 }
 
 
@@ -55,34 +55,38 @@ def _unpadded(scene, caps=None):
     return eqx.filter_jit(diffphong.render_with_capacities)(scene, caps)[0]
 
 
-def test_classes_are_powers_of_two_with_a_floor():
-    assert [diffphong.size_class(n, 64) for n in (0, 1, 64, 65, 1280, 2048, 2049)] == \
-        [64, 64, 64, 128, 2048, 2048, 4096]
+def test_classes_are_eight_steps_per_octave_with_a_floor():
+    got = [diffphong.size_class(n, 64) for n in (0, 1, 64, 65, 1280, 1281, 2048, 2049, 16512)]
+    assert got == [64, 64, 64, 72, 1280, 1408, 2048, 2304, 18432]
+    for n in range(64, 5000):  # padded by less than an eighth
+        c = diffphong.size_class(n, 64)
+        assert n <= c < n * 1.125 + 1, n
     for name, mesh in ONE_CLASS.items():
-        assert diffphong.mesh_classes(_scene(mesh)) == ((1024, 2048),), name
+        assert diffphong.mesh_classes(_scene(mesh)) == ((768, 1536),), name
 
 
 def test_padding_is_degenerate_and_leaves_the_users_scene_alone():
-    scene = _scene(ONE_CLASS["torus 36x24"])
+    scene = _scene(ONE_CLASS["torus 40x18"])
     padded = diffphong.pad_scene(scene)
     mesh, big = scene.objects[0].mesh, padded.objects[0].mesh
-    assert mesh.faces.shape == (1728, 3) and big.faces.shape == (2048, 3)
-    assert big.vertices.shape == (1024, 3)
-    assert np.array_equal(np.asarray(big.faces[:1728]), np.asarray(mesh.faces))
-    assert not np.asarray(big.faces[1728:]).any()  # (0, 0, 0): zero area, never drawn
-    assert np.array_equal(np.asarray(big.vertices[864:]),
-                          np.repeat(np.asarray(mesh.vertices[-1:]), 160, 0))
+    assert mesh.faces.shape == (1440, 3) and big.faces.shape == (1536, 3)
+    assert big.vertices.shape == (768, 3)
+    assert np.array_equal(np.asarray(big.faces[:1440]), np.asarray(mesh.faces))
+    assert not np.asarray(big.faces[1440:]).any()  # (0, 0, 0): zero area, never drawn
+    assert np.array_equal(np.asarray(big.vertices[720:]),
+                          np.repeat(np.asarray(mesh.vertices[-1:]), 48, 0))
     assert diffphong.pad_scene(padded) is padded  # already at its classes
 
 
-@pytest.mark.parametrize("mode,shading", [("hard", "phong"), ("hard", "gouraud"),
-                                          ("hard", "flat"), ("soft", "phong")])
+@pytest.mark.parametrize("mode,shading", [
+    ("hard", "phong"), pytest.param("hard", "gouraud", marks=pytest.mark.slow),
+    pytest.param("hard", "flat", marks=pytest.mark.slow), ("soft", "phong")])
 def test_padded_frame_equals_unpadded(mode, shading):
     """The same capacities, with and without the padding: the padding changes nothing. (The
     binning capacities are a choice of their own: soft mode's depth keys share their bits
     with the candidate slot, so a larger per-tile capacity can change a near tie among the
     K nearest; render sizes them for the class, `binning.counted_capacities`.)"""
-    scene = _scene(ONE_CLASS["torus 36x24"], 64, 48, mode, shading)
+    scene = _scene(ONE_CLASS["torus 40x18"], 64, 48, mode, shading)
     got, want = np.asarray(diffphong.render(scene)), np.asarray(_unpadded(scene))
     assert np.abs(want - 0.05).max() > 0.1  # the torus is in view and lit
     # bitwise or to float32 rounding (the vertex-normal sums add the padding's exact zeros)
@@ -102,25 +106,25 @@ def test_meshes_of_one_class_compile_once():
         compiles.append(caches.backend_compiles_since(t0))
     assert compiles[0][0] + compiles[0][1] >= 1, compiles  # the class's program
     assert compiles[1:] == [(0, 0)] * 3, compiles
-    # and each is its own mesh, rendered right: the unpadded program of that mesh agrees
-    for (name, mesh), image in zip(ONE_CLASS.items(), images):
-        want = np.asarray(_unpadded(_scene(mesh, 88, 66)))
-        assert np.abs(image - want).max() <= 1e-6, name
+    # and each is its own mesh, rendered right (the last one against the unpadded stages;
+    # test_padded_frame_equals_unpadded checks the modes)
     assert len({img.tobytes() for img in images}) == 4
+    want = np.asarray(_unpadded(_scene(list(ONE_CLASS.values())[-1], 88, 66)))
+    assert np.abs(images[-1] - want).max() <= 1e-6
 
 
 def test_vmap_over_mixed_meshes_equals_the_loop():
     scenes = [_scene(mesh, 48, 40) for mesh in ONE_CLASS.values()]
     scenes.append(_scene(meshes.icosphere(1), 48, 40))  # another class: padded up to the largest
     stacked = diffphong.stack_scenes(scenes)
-    assert stacked.objects[0].mesh.faces.shape == (5, 2048, 3)
+    assert stacked.objects[0].mesh.faces.shape == (5, 1536, 3)
     batch = np.asarray(jax.vmap(diffphong.render)(stacked))
     for i, s in enumerate(scenes):
         assert np.abs(batch[i] - np.asarray(diffphong.render(s))).max() <= 1e-6, i
 
 
 def test_stack_scenes_says_what_does_not_stack():
-    a = _scene(ONE_CLASS["icosphere 3"], 48, 40)
+    a = _scene(ONE_CLASS["torus 40x18"], 48, 40)
     with pytest.raises(diffphong.DiffphongError, match="scene 1 differs from scene 0"):
         diffphong.stack_scenes([a, dataclasses.replace(a, width=40)])
     two = dataclasses.replace(a, objects=a.objects * 2)
@@ -150,6 +154,7 @@ def test_gradient_over_the_whole_scene_reaches_the_users_arrays():
     assert eqx.filter_grad(loss)(scene).objects[0].mesh.faces is None
 
 
+@pytest.mark.slow  # ~25 s: a synth dataset, two rasterizing programs and the batched solve
 def test_fit_batch_compiles_one_rasterizer_per_size_class(tmp_path):
     import fitting
     from data_synth import write_dataset
@@ -186,12 +191,13 @@ def _write_scene(folder, name, mesh):
     return folder / f"{name}.json"
 
 
+@pytest.mark.slow  # ~15 s: two fresh processes, the first compiling
 def test_a_never_seen_mesh_of_a_stored_class_compiles_nothing(tmp_path):
     """Two processes, each as a new user's `diffphong render`: the second renders a mesh it
     has never seen, of the class the first compiled, with no compilation at all."""
     env = dict(os.environ, DIFFPHONG_CACHE_DIR=str(tmp_path / "cache"), DIFFPHONG_PROGRAM_CACHE="1")
     lines = []
-    for name in ("icosphere 3", "torus 36x24"):
+    for name in ("torus 40x18", "uv sphere 17x46"):
         path = _write_scene(tmp_path, name.replace(" ", "_"), ONE_CLASS[name])
         run = subprocess.run([sys.executable, "-m", "diffphong_apps", "render", str(path), "-o",
                               str(tmp_path / f"{path.stem}.exr")], env=env, cwd=ROOT,

@@ -1,9 +1,9 @@
 """Meshes are data (`diffphong.sizes`): what padding to a size class costs, and what sharing
 one program per class saves.
 
-- padding cost: a frame whose mesh lies just above a class boundary (a UV sphere of 16,896
-  faces and 8,450 vertices, padded to 32,768 and 16,384), and the peers' icosphere of 20,480
-  faces (padded to 32,768), rendered by `render` (padded, capacities sized for the whole
+- padding cost: a frame whose mesh lies just above a class boundary (a UV sphere of 16,512
+  faces and 8,258 vertices, padded to 18,432 and 9,216: 11.6% more of each), and the peers'
+  icosphere (20,480 faces, a class of its own; 10,242 vertices padded to 11,264), rendered by `render` (padded, capacities sized for the whole
   class) against the same stages jitted on the unpadded arrays with the capacities the
   mesh itself needs; hard forward and soft forward+backward, side by side
   (`time_interleaved`: the ratios are per round).
@@ -28,8 +28,18 @@ import numpy as np
 
 from .common import Table, clock, round_ratios, time_interleaved
 
-#: the mesh just above a class boundary: 2 * 132 * 64 = 16,896 faces (3% above 16,384)
-ABOVE = (65, 132)
+#: the mesh just above a class boundary: 2 * 129 * 64 = 16,512 faces (0.8% above the class
+#: of 16,384, so padded to the next one, 18,432)
+ABOVE = (65, 129)
+#: four meshes of different connectivity in one class (768 vertices, 1536 faces)
+ONE_CLASS = (("torus 40x18", ("torus", 1.0, 0.4, 40, 18)), ("UV sphere 20x40", ("uv_sphere", 20, 40)),
+             ("torus 32x23", ("torus", 1.0, 0.4, 32, 23)), ("UV sphere 17x46", ("uv_sphere", 17, 46)))
+
+
+def _mesh(spec):
+    from data_synth import meshes
+
+    return getattr(meshes, spec[0])(*spec[1:])
 
 
 def _scene(mesh, side: int, mode: str):
@@ -80,16 +90,12 @@ def _one_process(quick: bool) -> dict:
 
     import diffphong
     from diffphong import caches
-    from data_synth import meshes
 
     caches.listen_for_compiles()
     side = 64 if quick else 128
     rows = []
-    for label, mesh in [("icosphere 3", meshes.icosphere(3)),
-                        ("UV sphere 20x40", meshes.uv_sphere(20, 40)),
-                        ("torus 40x18", meshes.torus(1.0, 0.4, 40, 18)),
-                        ("torus 36x24", meshes.torus(1.0, 0.4, 36, 24))]:
-        scene = _scene(mesh, side, "hard")
+    for label, spec in ONE_CLASS:
+        scene = _scene(_mesh(spec), side, "hard")
         t0, start = time.time(), clock()
         jax.block_until_ready(diffphong.render(scene))
         wall = clock() - start
@@ -118,14 +124,12 @@ def _write_scene(folder: str, name: str, mesh) -> str:
 
 
 def _command_rows(table: Table) -> None:
-    from data_synth import meshes
-
     with tempfile.TemporaryDirectory() as folder:
         env = dict(os.environ, DIFFPHONG_CACHE_DIR=os.path.join(folder, "cache"),
                    DIFFPHONG_PROGRAM_CACHE="1")
-        runs = [("first mesh, empty cache", "icosphere", meshes.icosphere(3)),
-                ("never-seen mesh, same class", "torus", meshes.torus(1.0, 0.4, 36, 24)),
-                ("never-seen mesh, same class", "uv_sphere", meshes.uv_sphere(20, 40))]
+        runs = [("first mesh, empty cache", "torus", _mesh(ONE_CLASS[0][1])),
+                ("never-seen mesh, same class", "uv_sphere", _mesh(ONE_CLASS[1][1])),
+                ("never-seen mesh, same class", "torus2", _mesh(ONE_CLASS[2][1]))]
         for label, name, mesh in runs:
             path = _write_scene(folder, name, mesh)
             start = clock()
