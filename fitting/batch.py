@@ -54,7 +54,8 @@ def problem_mesh(devices=None) -> Mesh:
 def _solve_one(problem: Problem, theta0, config: SolverConfig):
     theta, stats = solve_problem(problem, theta0, config)
     r, jac = residuals_and_jacobian(problem, theta)
-    return {"theta": theta, "steps": stats["steps"], "result": stats["result"],
+    return {"theta": theta, "steps": stats["steps"], "coarse_steps": stats["coarse_steps"],
+            "result": stats["result"],
             "cost": stats["cost"], "start_cost": cost(theta0, problem), "r": r, "jac": jac}
 
 

@@ -18,14 +18,9 @@ from .fitter import result_message
 from .params import applier, constrained, grouped
 from .result import FitResult, grouped_errors
 from .solve import SolverConfig, result_name
-from .uncertainty import TOLERANCE, analyse_batch, length_scales
+from .uncertainty import TOLERANCE, analyse_batch, length_scales, scene_centre
 
 __all__ = ["finish", "scene_centre"]
-
-
-def scene_centre(scene: Scene) -> np.ndarray:
-    """The mean of every vertex of `scene` (world frame): where its length scale is taken."""
-    return np.mean(np.concatenate([np.asarray(o.mesh.vertices) for o in scene.objects]), 0)
 
 
 def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: float,
@@ -67,7 +62,7 @@ def finish(prepared: Prepared, out: dict, config: SolverConfig, wall_seconds: fl
             scene=fitted[i],
             values={g: np.asarray(v) for g, v in grouped(layout, x).items()},
             standard_errors=grouped_errors(layout, info["standard_errors"], flagged),
-            iterations=int(out["steps"][i]),
+            iterations=int(out["steps"][i]), coarse_iterations=int(out["coarse_steps"][i]),
             residual=math.sqrt(c / count) if math.isfinite(c) else float("inf"),
             result=result, success=result == "successful", solver=config.solver,
             wall_seconds=wall_seconds, compile_seconds=compile_seconds,

@@ -208,7 +208,8 @@ def _finish(problem: Problem, scenes, theta, theta0, stats, config, history, cou
     return FitResult(
         scene=fitted[0] if len(fitted) == 1 else fitted, values=values,
         standard_errors=grouped_errors(layout, info["standard_errors"], flagged),
-        iterations=int(stats["steps"]), residual=residual, result=result,
+        iterations=int(stats["steps"]), coarse_iterations=int(stats["coarse_steps"]),
+        residual=residual, result=result,
         success=result == "successful", solver=config.solver,
         wall_seconds=time.perf_counter() - start, compile_seconds=compile_seconds_since(t0),
         solve_seconds=solve_seconds,

@@ -215,8 +215,12 @@ def pixel_views(arrays, target, sqrt_w, background, pixels: int | None = None):
     keep = (valid & np.any(sqrt_w > 0, axis=-1)).reshape(n, -1)
     count = keep.sum(axis=1)
     pixels = int(count.max(initial=0)) if pixels is None else pixels
-    # each problem's drawn pixels in row-major order (as np.nonzero), then the others
-    take = np.argsort(~keep, axis=1, kind="stable")[:, :pixels]
+    # each problem's drawn pixels in row-major order (as np.nonzero), then pixel 0 for
+    # the rows that `real` marks as padding
+    take = np.zeros((n, pixels), np.int64)
+    for i in range(n):
+        rows = np.flatnonzero(keep[i])[:pixels]
+        take[i, :rows.size] = rows
     real = np.arange(pixels)[None, :] < count[:, None]
     bg = (np.asarray(background)[:, None, None, :] - target) * sqrt_w
     bg = np.sum(np.where(~valid[..., None], bg, 0.0) ** 2, axis=(1, 2, 3))

@@ -53,6 +53,8 @@ class FitResult:
         iteration, residual (RMS at the point evaluated), accepted_residual, step (max
         |delta theta|), seconds (since the solve began), theta (accepted point); with
         multistart one dict per start), message (one line in words).
+    coarse_iterations: steps of the coarse stage that came before `iterations` (a fit of
+        many cached pixels is first solved on a subset of them: `fitting.solve.lm_solve`).
     programs: for `fit_batch`, what the batch compiled: "size_classes" (groups of problems
         whose meshes share a size class, `diffphong.sizes`), "rasterize" and "solve"
         (programs traced and compiled for them; 0 where this process had them already).
@@ -78,6 +80,7 @@ class FitResult:
     start_residual: float = float("nan")
     solve_seconds: float = float("nan")
     programs: dict[str, int] | None = None
+    coarse_iterations: int = 0
 
     def report(self) -> dict[str, Any]:
         """The JSON-safe "fit" section: standard errors ("unidentifiable" for flagged
@@ -86,6 +89,8 @@ class FitResult:
             "standard_errors": self.standard_errors,
             "values": {k: v for k, v in self.values.items()},
             "iterations": int(self.iterations),
+            **({"coarse_iterations": int(self.coarse_iterations)} if self.coarse_iterations
+               else {}),
             "residual": self.residual,
             "start_residual": self.start_residual,
             "wall_seconds": self.wall_seconds,

@@ -11,6 +11,7 @@ to the sink installed by `progress_sink` (used by `fitting.fit`; leave it off un
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from typing import Callable
 
@@ -216,7 +217,8 @@ def _solve_full(problem: Problem, theta0: jax.Array, config: SolverConfig):
 def solve_problem(problem: Problem, theta0: jax.Array, config: SolverConfig):
     """Fits theta (the unconstrained vector of `problem.layout`) from `theta0`.
 
-    Returns `(theta, stats)`; stats holds arrays: "steps" (solver iterations), "result"
+    Returns `(theta, stats)`; stats holds arrays: "steps" (solver iterations),
+    "coarse_steps" (those of `lm_solve`'s coarse stage, before them; else 0), "result"
     (optimistix result code, see `result_name`), "cost" (sum of squared weighted residuals
     over all pixels at theta), "start" (theta after the linear initialisation). A solve that
     ends non-finite returns the start instead (result says "nonfinite"), never NaN values.
@@ -237,7 +239,7 @@ def optimistix_solve(problem: Problem, theta0: jax.Array, config: SolverConfig):
     finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
     code = jnp.where(finite, code, optx.RESULTS.nonfinite._value)
     theta = jnp.where(finite, theta, theta0)
-    return theta, {"steps": steps, "result": code,
+    return theta, {"steps": steps, "coarse_steps": jnp.zeros_like(steps), "result": code,
                    "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
 
 
@@ -316,18 +318,69 @@ def _lm_core(problem: Problem, theta0, config: SolverConfig):
     return s["y"], s["steps"], code
 
 
+#: a problem of cached pixels with at least COARSE_MIN_PIXELS pixels is first solved on
+#: about COARSE_PIXELS of them (every k-th drawn pixel of each view), then on all of them
+#: from there (`lm_solve`)
+COARSE_PIXELS = 4096
+COARSE_MIN_PIXELS = 4 * COARSE_PIXELS
+
+
+def coarse_stride(problem: Problem) -> int:
+    """Every how many pixels the coarse stage of `lm_solve` keeps (1: no coarse stage).
+    Static: from the shapes of `problem` alone. Only problems whose views are all cached
+    pixels (kind "pixels": hard mode, per-pixel Phong, camera fixed) have one."""
+    if not problem.views or any(v.kind != "pixels" for v in problem.views):
+        return 1
+    pixels = sum(int(v.target.shape[-2]) for v in problem.views)
+    return pixels // COARSE_PIXELS if pixels >= COARSE_MIN_PIXELS else 1
+
+
+def coarse_problem(problem: Problem, stride: int) -> Problem:
+    """`problem` with every `stride`-th pixel of each view (the pixels are in row-major
+    order, so these are spread over the whole object)."""
+    def thin(view):
+        rows = lambda x: x[..., ::stride, :] if x.ndim >= 2 and x.shape[-1] == 3 else \
+            x[..., ::stride]
+        return eqx.tree_at(lambda v: (v.target, v.sqrt_weight, v.points, v.normals,
+                                      v.view_dirs, v.object_index), view,
+                           (rows(view.target), rows(view.sqrt_weight), rows(view.points),
+                            rows(view.normals), rows(view.view_dirs),
+                            view.object_index[..., ::stride]))
+    return Problem(problem.scenes, tuple(thin(v) for v in problem.views), problem.layout)
+
+
 def lm_solve(problem: Problem, theta0, config: SolverConfig):
     """`solve_problem` for config.solver "lm", with the lean loop `_lm_core` in place of
     optimistix's: the same (theta, stats). Pure; jit it, vmap it over problems (with
-    `config.verbose` off under vmap). `solve_problem` sends "lm" here."""
-    if config.linear_init:
-        theta0 = linear_init(problem, theta0)
-    theta, steps, code = _lm_core(problem, theta0, config)
+    `config.verbose` off under vmap). `solve_problem` sends "lm" here.
+
+    Coarse to fine: a problem of many cached pixels (`coarse_stride` > 1) is solved first
+    on every k-th pixel (about COARSE_PIXELS of them; noise-free, its solution is the
+    full problem's), without progress reports; the full problem then starts there and
+    needs only the last few steps (the 256x256 benchmark fit: 22 full steps before, 2-4
+    after 20-odd steps on an eighth of the pixels). The result is the full problem's
+    solution either way. stats "steps" counts the full problem's steps (those the progress
+    sink reports), "coarse_steps" the coarse stage's (each stage at most max_steps)."""
+    stride = coarse_stride(problem)
+    coarse_steps = jnp.asarray(0)
+    if stride > 1:
+        coarse = coarse_problem(problem, stride)
+        if config.linear_init:
+            theta0 = linear_init(coarse, theta0)
+        quiet = dataclasses.replace(config, verbose=False)
+        theta1, coarse_steps, code1 = _lm_core(coarse, theta0, quiet)
+        usable = jnp.all(jnp.isfinite(theta1)) & (code1 != _NONFINITE)
+        theta_full = jnp.where(usable, theta1, theta0)
+    else:
+        if config.linear_init:
+            theta0 = linear_init(problem, theta0)
+        theta_full = theta0
+    theta, steps, code = _lm_core(problem, theta_full, config)
     final_cost = cost(theta, problem)
     finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(final_cost)
     code = jnp.where(finite, code, _NONFINITE)
     theta = jnp.where(finite, theta, theta0)
-    return theta, {"steps": steps, "result": code,
+    return theta, {"steps": steps, "coarse_steps": coarse_steps, "result": code,
                    "cost": jnp.where(finite, final_cost, jnp.inf), "start": theta0}
 
 

@@ -39,9 +39,17 @@ def _length_scale(problem: Problem, layout: Layout, theta) -> np.ndarray:
     """Per theta entry: |x| for positive parameters, a distance for positions
     (`length_scales` for one problem)."""
     scene = problem.scenes[0]
-    centre = np.mean(np.concatenate([np.asarray(o.mesh.vertices) for o in scene.objects]), 0)
+    centre = scene_centre(scene)
     return length_scales(layout, np.asarray(theta)[None], centre[None],
                          np.asarray(scene.camera.target)[None])[0]
+
+
+def scene_centre(scene) -> np.ndarray:
+    """The mean of the vertices that the faces of `scene` use (world frame): where a position's
+    length scale is measured. Padding to a size class (`diffphong.pad_scene`) changes it not:
+    its vertices are used by no face."""
+    used = [np.asarray(o.mesh.vertices)[np.unique(np.asarray(o.mesh.faces))] for o in scene.objects]
+    return np.mean(np.concatenate(used), 0)
 
 
 def _words(keys: list[str], labels: list[str], layout: Layout) -> str:
@@ -90,25 +98,25 @@ def analyse(problem: Problem, theta, tol: float = TOLERANCE, r=None, jac=None) -
     model = np.concatenate([np.ravel(np.asarray(v.target * v.sqrt_weight)) for v in problem.views]) + r
     norm = max(float(np.linalg.norm(model)), 1e-300)
     sigma2 = float(r @ r) / max(n - p, 1)
-    scale = _length_scale(problem, layout, theta)
-    s, vt, jtj_x = _svd_and_gram(jac_x * scale, scale)
+    s, vt, jtj_x = _svd_and_gram(jac_x, _length_scale(problem, layout, theta))
     return _summary(layout, s, vt, norm, sigma2, jtj_x, n, tol, jac_x)
 
 
-def _svd_and_gram(rel, scale):
+def _svd_and_gram(jac_x, scale):
     """Singular values (descending) and right singular vectors (rows) of the relative
-    Jacobian `rel` (..., N, P), and J^T J in the parameters' own units (rel / scale), all
-    from the P x P Gram matrix rel^T rel in float64 (its eigenvalues are the squared
-    singular values): one pass over the tall matrix instead of its SVD (the 256x256 fit's
+    Jacobian jac_x * scale (jac_x: (..., N, P) in the parameters' own units, `scale` their
+    length scales), and J^T J = jac_x^T jac_x, all from that P x P Gram matrix in float64
+    (the relative one is it scaled on both sides; its eigenvalues are the squared singular
+    values): one pass over the tall matrix instead of an SVD of it (the 256x256 fit's
     102,588 x 11: 6-7 ms against 90-480 ms for NumPy's SVD on this 2-core machine). The
     singular values lose accuracy only below sqrt(eps) ~ 1e-8 of the largest, far under
     the flagging tolerance (TOLERANCE of the model's norm)."""
-    gram = np.swapaxes(rel, -1, -2) @ rel
-    eig, vec = np.linalg.eigh(gram)
+    gram = np.swapaxes(jac_x, -1, -2) @ jac_x
+    scale = np.asarray(scale, np.float64)
+    eig, vec = np.linalg.eigh(gram * (scale[..., :, None] * scale[..., None, :]))
     s = np.sqrt(np.maximum(eig[..., ::-1], 0.0))
     vt = np.swapaxes(vec[..., ::-1], -1, -2)
-    scale = np.asarray(scale, np.float64)
-    return s, vt, gram / (scale[..., :, None] * scale[..., None, :])
+    return s, vt, gram
 
 
 def analyse_batch(layout: Layout, thetas, r, jac, models, n_residuals, scales, tol: float = TOLERANCE,
@@ -129,8 +137,7 @@ def analyse_batch(layout: Layout, thetas, r, jac, models, n_residuals, scales, t
     norms = np.maximum(np.sqrt(np.einsum("bn,bn->b", model, model)), 1e-300)
     n = np.asarray(n_residuals)
     sigma2 = np.einsum("bn,bn->b", r, r) / np.maximum(n - p, 1)
-    scales = np.asarray(scales, np.float64)
-    s, vt, jtj = _svd_and_gram(jac_x * scales[:, None, :], scales)
+    s, vt, jtj = _svd_and_gram(jac_x, scales)
     described = _described(layout)
     infos = [_summary(layout, s[i], vt[i], float(norms[i]), float(sigma2[i]), jtj[i], int(n[i]),
                       tol, jac_x[i] if rows is None else jac_x[i][rows[i]], described,
