@@ -24,6 +24,7 @@ FAMILIES = {
     "fitting": "fitting_family",
     "mitsuba_fit": "mitsuba_fit",
     "sizes": "sizes",
+    "fit_target": "fit_target",
 }
 
 
