@@ -221,6 +221,9 @@ def test_cli_fits_a_synth_dataset(tmp_path, capsys):
     fitted = json.loads((out / "scene_0000.json").read_text())
     assert fitted["fit"]["result"] == "successful" and "truth_errors" in fitted
     assert os.path.exists(os.path.join(out, fitted["objects"][0]["mesh"]))
+    # one mesh kind, one size class: what the batch compiled is in every record's report
+    assert fitted["fit"]["programs"]["size_classes"] == 1
+    assert fitted["fit"]["programs"]["solve"] in (0, 1)  # 0: compiled by an earlier test
 
 
 # ------------------------------------------------------------------------ batched paths

@@ -195,8 +195,12 @@ def run(args) -> int:
     if not args.quiet:
         print(format_table(rows))
         ok = sum(r["result"] == "successful" for r in rows)
+        programs = records[0]["fit"].get("programs") if records else None
+        compiled = "" if not programs else (
+            f"; {programs['size_classes']} mesh size class(es): compiled "
+            f"{programs['rasterize']} rasterizing and {programs['solve']} solving program(s)")
         print(f"{ok}/{len(rows)} successful; {len(rows)} fitted scenes and summary.csv in "
-              f"{args.output}", file=sys.stderr)
+              f"{args.output}{compiled}", file=sys.stderr)
     return 0
 
 
