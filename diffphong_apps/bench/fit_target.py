@@ -29,7 +29,7 @@ def run(quick: bool) -> list[Table]:
                   "noise-free)", ["solver", "hard render ms", "fit wall - compile ms",
                                   "solve ms", "renders (median)", "renders (quartiles)",
                                   "median fit / fastest render", "steps (coarse + full)",
-                                  "max rel. error", "target", "met"])
+                                  "max rel. error", "first fit compile s", "target", "met"])
     for solver in ("lm", "dogleg"):
         cold = fitting.fit(start, target, FREE, solver=solver)  # compiles
         fits = []
@@ -51,9 +51,8 @@ def run(quick: bool) -> list[Table]:
                   1e3 * float(np.median([r.solve_seconds for r in fits[-repeats:]])),
                   float(q[1]), f"{q[0]:.1f}-{q[2]:.1f}",
                   float(np.median(whole)) / t["render"]["min"],
-                  f"{last.coarse_iterations} + {last.iterations}", err, TARGET_RENDERS,
-                  bool(q[1] <= TARGET_RENDERS))
-        del cold
+                  f"{last.coarse_iterations} + {last.iterations}", err, cold.compile_seconds,
+                  TARGET_RENDERS, bool(q[1] <= TARGET_RENDERS))
     jax.clear_caches()
     table.notes.append("renders: per round, the fit's wall_seconds - compile_seconds over that "
                        "round's render time ('met' is judged on their median); the fastest "
