@@ -17,6 +17,9 @@ What each holds, and its key:
   sharded solver.
 - `LEAF_SLOTS`: per (parameter layout, scene structure), where the free leaves sit among a
   scene's flat leaves (`fitting.fit_batch` writes its results into many scenes at once).
+- `PADDED`: the padded copies of recently rendered meshes (`sizes.pad_mesh`), keyed by the
+  identity of the mesh's arrays (JAX arrays and read-only faces cannot change), at most
+  `PADDED_MAX` of them: rendering the same mesh again pads nothing.
 - `COMPILE_SPANS`: (start, end, event) of every trace, lowering and backend compile JAX
   reported since something started listening (`listen_for_compiles`: a fit, the command
   line): a fit's `compile_seconds` is their union over its run, and
@@ -32,7 +35,8 @@ from __future__ import annotations
 import os
 from collections import Counter
 
-__all__ = ["CAPACITIES", "COMPILED", "COMPILE_SPANS", "LEAF_SLOTS", "PROGRAMS", "PROGRAM_STATS",
+__all__ = ["CAPACITIES", "COMPILED", "COMPILE_SPANS", "LEAF_SLOTS", "PADDED", "PROGRAMS",
+           "PROGRAM_STATS",
            "RESERVED", "TRACE_COUNTS", "backend_compiles_since", "clear_caches",
            "compile_seconds_since", "enable_compile_cache", "listen_for_compiles"]
 
@@ -44,6 +48,8 @@ PROGRAM_STATS: Counter = Counter(stored=0, loaded=0, unusable=0)
 COMPILED: dict = {}
 LEAF_SLOTS: dict = {}
 COMPILE_SPANS: list = []
+PADDED: dict = {}
+PADDED_MAX = 8
 COMPILE_LISTENING: list = []  # [True] once the listener is registered (it stays)
 #: JAX's monitoring events of a compilation (jax.monitoring duration events)
 BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
@@ -108,7 +114,7 @@ def clear_caches(jax_caches: bool = False) -> None:
     With `jax_caches`, also `jax.clear_caches()`: JAX's in-memory jit caches of every
     function in the process (not only diffphong's), which frees the compiled executables.
     Files on disk (JAX's persistent cache, stored programs) are kept."""
-    for store in (CAPACITIES, RESERVED, PROGRAMS, COMPILED, LEAF_SLOTS, COMPILE_SPANS):
+    for store in (CAPACITIES, RESERVED, PROGRAMS, COMPILED, LEAF_SLOTS, COMPILE_SPANS, PADDED):
         store.clear()
     TRACE_COUNTS.clear()
     for name in PROGRAM_STATS:

@@ -36,7 +36,8 @@ FREE_NAMES = ("ambient", "diffuse", "specular", "shininess", "attenuation_k",
 
 def _face_indices(faces):
     """Face indices as an (F, 3) int32 array leaf: a JAX array (traced or batched) is kept as
-    it is, anything else becomes a NumPy int32 array (host-side counts need no transfer)."""
+    it is, anything else becomes a read-only NumPy int32 array (host-side counts need no
+    transfer, and the padded copy `sizes.pad_mesh` keeps for it stays valid)."""
     if isinstance(faces, jax.Array):
         if not jnp.issubdtype(faces.dtype, jnp.integer):
             raise DiffphongError(f"mesh faces: integer vertex indices are needed, got {faces.dtype}")
@@ -44,7 +45,10 @@ def _face_indices(faces):
     array = np.asarray(faces)
     if array.size and not np.issubdtype(array.dtype, np.integer):
         raise DiffphongError(f"mesh faces: integer vertex indices are needed, got {array.dtype}")
-    return array.astype(np.int32, copy=False)
+    if array.dtype != np.int32 or array.flags.writeable:
+        array = np.array(array, np.int32)  # a read-only copy: a mesh's faces never change
+        array.flags.writeable = False
+    return array
 
 
 def _float(x) -> Array:

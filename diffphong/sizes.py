@@ -28,6 +28,7 @@ class and stacks them into one batched Scene for `jax.vmap`.
 
 from __future__ import annotations
 
+import weakref
 from typing import Sequence
 
 import equinox as eqx
@@ -35,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .caches import PADDED, PADDED_MAX
 from .errors import DiffphongError
 from .scene import Mesh, Scene
 
@@ -77,13 +79,36 @@ def _pad_rows(x, rows: int, mode: str):
     return np.pad(np.asarray(x), widths, mode=mode)
 
 
+def _immutable(x) -> bool:
+    return x is None or (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer)) or \
+        (isinstance(x, np.ndarray) and not x.flags.writeable)
+
+
 def pad_mesh(mesh: Mesh, vertices: int, faces: int) -> Mesh:
     """`mesh` with `vertices` vertices and `faces` faces (both at least its own counts): the
-    padding is degenerate faces (0, 0, 0), copies of the last vertex and zero file normals."""
+    padding is degenerate faces (0, 0, 0), copies of the last vertex and zero file normals.
+    A concrete mesh's padded copy is kept (`caches.PADDED`, by the identity of its arrays,
+    which cannot change), so that rendering it again pads and transfers nothing."""
+    parts = (mesh.vertices, mesh.normals, mesh.faces)
+    key = None
+    if all(_immutable(x) for x in parts):
+        key = tuple(id(x) for x in parts) + (vertices, faces)
+        hit = PADDED.get(key)
+        if hit is not None and all((r is None and x is None) or (r is not None and r() is x)
+                                   for r, x in zip(hit[0], parts)):
+            return hit[1]
     v = _pad_rows(mesh.vertices, vertices, "edge")
     n = None if mesh.normals is None else _pad_rows(mesh.normals, vertices, "constant")
     f = _pad_rows(mesh.faces, faces, "constant")
-    return Mesh(vertices=v, normals=n, faces=f, path=mesh.path)
+    if key is not None:  # device arrays once, so that canonicalize has nothing to convert
+        v, f = jnp.asarray(v), jnp.asarray(f)
+        n = None if n is None else jnp.asarray(n)
+    padded = Mesh(vertices=v, normals=n, faces=f, path=mesh.path)
+    if key is not None:
+        if len(PADDED) >= PADDED_MAX:
+            PADDED.pop(next(iter(PADDED)))
+        PADDED[key] = (tuple(None if x is None else weakref.ref(x) for x in parts), padded)
+    return padded
 
 
 def pad_scene(scene: Scene, classes: Sequence[tuple[int, int]] | None = None) -> Scene:
