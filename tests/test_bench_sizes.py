@@ -21,7 +21,8 @@ def test_bench_sizes_and_fit_target_quick(tmp_path):
     assert len(padding) == 4
     for row in padding:
         assert int(row["face class"]) >= int(row["faces"])
-        assert float(row["ratio median"]) > 0
+        assert int(row["vertex class"]) >= int(row["vertices"])
+        assert float(row["padded / unpadded median"]) > 0
     process = table("sizes_process")
     assert [r["class (vertices, faces)"] for r in process] == ["(768, 1536)"] * 4
     assert int(process[0]["programs compiled"]) >= 1

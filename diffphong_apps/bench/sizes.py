@@ -56,32 +56,38 @@ def _padding_rows(table: Table, quick: bool) -> None:
     import jax.numpy as jnp
 
     import diffphong
+    from diffphong import caches
     from data_synth import meshes
 
     side = 64 if quick else 256
-    repeats = 3 if quick else 9
+    repeats = 3 if quick else 11
     cases = [("UV sphere just above a class", meshes.uv_sphere(*((9, 30) if quick else ABOVE))),
              ("icosphere (the peers' sphere)", meshes.icosphere(3 if quick else 5))]
     for label, mesh in cases:
         for mode in ("hard", "soft"):
             scene = diffphong.canonicalize(_scene(mesh, side, mode))
-            caps = diffphong.counted_capacities(scene, whole_class=False)
-            plain = eqx.filter_jit(lambda s, c=caps: diffphong.render_with_capacities(s, c)[0])
+            diffphong.render(scene)  # sizes the class's capacities, as a user's first call
+            padded = diffphong.canonicalize(diffphong.pad_scene(scene))
+            own = diffphong.counted_capacities(scene, whole_class=False)
+            cls = caches.CAPACITIES[diffphong.capacity_key(scene)]
+            image = lambda s, c: diffphong.render_with_capacities(s, c)[0]
             if mode == "hard":
-                fns = {"padded": lambda: diffphong.render(scene), "unpadded": lambda: plain(scene)}
+                run = eqx.filter_jit(image)
             else:
-                padded_grad = eqx.filter_jit(eqx.filter_grad(
-                    lambda s: jnp.sum(diffphong.render(s))))
-                plain_grad = eqx.filter_jit(eqx.filter_grad(lambda s: jnp.sum(plain(s))))
-                diffphong.render(scene)  # sizes the capacities outside the transformation
-                fns = {"padded": lambda: jax.tree_util.tree_leaves(padded_grad(scene)),
-                       "unpadded": lambda: jax.tree_util.tree_leaves(plain_grad(scene))}
+                run = eqx.filter_jit(eqx.filter_grad(lambda s, c: jnp.sum(image(s, c))))
+            entry = (lambda: diffphong.render(scene)) if mode == "hard" else \
+                (lambda g=eqx.filter_jit(eqx.filter_grad(lambda s: jnp.sum(diffphong.render(s)))):
+                 jax.tree_util.tree_leaves(g(scene)))
+            leaves = jax.tree_util.tree_leaves
+            fns = {"unpadded": lambda: leaves(run(scene, own)),
+                   "padded": lambda: leaves(run(padded, cls)), "entry": entry}
             t = time_interleaved(fns, repeats)
             q = round_ratios(t["padded"], t["unpadded"])
             (v_class, f_class), = diffphong.mesh_classes(scene)
-            table.add(label, scene.num_faces, f_class, "hard forward" if mode == "hard"
-                      else "soft forward+backward", 1e3 * t["unpadded"]["median"],
-                      1e3 * t["padded"]["median"], q[1], f"{q[0]:.3f}-{q[2]:.3f}")
+            table.add(label, scene.num_faces, f_class, scene.objects[0].mesh.vertices.shape[0],
+                      v_class, "hard forward" if mode == "hard" else "soft forward+backward",
+                      1e3 * t["unpadded"]["median"], 1e3 * t["padded"]["median"], q[1],
+                      f"{q[0]:.3f}-{q[2]:.3f}", 1e3 * t["entry"]["median"])
 
 
 def _one_process(quick: bool) -> dict:
@@ -148,12 +154,16 @@ def run(quick: bool) -> list[Table]:
     from .common import run_worker
 
     padding = Table("sizes_padding", "The cost of padding to a size class (side by side)",
-                    ["mesh", "faces", "face class", "work", "unpadded ms", "padded ms",
-                     "ratio median", "ratio quartiles"])
+                    ["mesh", "faces", "face class", "vertices", "vertex class", "work",
+                     "unpadded ms", "padded ms", "padded / unpadded median",
+                     "ratio quartiles", "render() ms"])
     _padding_rows(padding, quick)
-    padding.notes.append("unpadded: the same stages (`render_with_capacities`) jitted on the "
-                         "mesh's own arrays with the capacities it needs; padded: `render`, "
-                         "whose program serves every mesh of the class")
+    padding.notes.append("unpadded: the stages (`render_with_capacities`, jitted) on the mesh's "
+                         "own arrays with the capacities it alone needs; padded: the same on "
+                         "the mesh padded to its class with the class's capacities (the "
+                         "program `render` runs for every mesh of the class); render(): the "
+                         "entry point itself (padding cached, capacities looked up, overflow "
+                         "checked), for the same mesh; medians of interleaved rounds")
     within = Table("sizes_process", "Four meshes of one class in one fresh process (hard, "
                    "first render of each)",
                    ["mesh", "faces", "class (vertices, faces)", "first render s",
