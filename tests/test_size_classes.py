@@ -206,3 +206,20 @@ def test_a_never_seen_mesh_of_a_stored_class_compiles_nothing(tmp_path):
         lines.append(run.stderr.strip().splitlines()[-1])
     assert "compiling" in lines[0], lines
     assert "(no compilation: program from the persistent cache)" in lines[1], lines
+
+
+def test_fragments_of_a_padded_multi_object_scene_shade_back_to_the_render():
+    """`rasterize` gives face ids of the padded meshes (object 1's faces start after object
+    0's padded class); `shade_fragments` pads the same way, so the two halves still make
+    the render."""
+    a = _scene(ONE_CLASS["torus 40x18"], 48, 40)
+    v, f = meshes.icosphere(1)
+    ball = dataclasses.replace(a.objects[0], mesh=diffphong.Mesh(
+        vertices=jnp.asarray(0.3 * v + np.array([0.0, 0.0, 0.5]), jnp.float32), normals=None,
+        faces=f))
+    scene = dataclasses.replace(a, objects=(a.objects[0], ball))
+    fragments = diffphong.rasterize(scene)
+    drawn = np.asarray(fragments.face)[np.asarray(fragments.valid)]
+    assert drawn.max() >= 1536  # the ball's faces come after the torus's padded class
+    np.testing.assert_allclose(np.asarray(diffphong.shade_fragments(scene, fragments)),
+                               np.asarray(diffphong.render(scene)), atol=1e-6)
