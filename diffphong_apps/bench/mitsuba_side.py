@@ -137,13 +137,17 @@ def run(quick: bool) -> list[Table]:
 
 def _mse_gradients(mi, dr, ply, side, target):
     """Mitsuba's forward+backward of the mean squared error against `target` (`direct_projective`,
-    1 spp, a new seed each call), to the BSDF's reflectance and to the vertex positions."""
-    scene = mitsuba_scene(mi, ply, side, "direct_projective")
-    params = mi.traverse(scene)
+    1 spp, a new seed each call), to the BSDF's reflectance and to the vertex positions. Each
+    has a scene of its own: with one shared scene, the vertex gradient's update of the vertex
+    parameter made the next reflectance call rebuild the BVH (261.7 ms against 60 ms alone,
+    on machine C, 2026-12-18)."""
     state = {"seed": 100}
     reference = mi.TensorXf(np.asarray(target, np.float32))
 
     def gradient(key):
+        scene = mitsuba_scene(mi, ply, side, "direct_projective")
+        params = mi.traverse(scene)
+
         def call():
             state["seed"] += 1
             dr.enable_grad(params[key])
