@@ -198,9 +198,10 @@ def pixel_arrays(scene: Scene, fragments: Fragments):
 def _gather(take, real, x, fill=0):
     """Rows `take` (N, n) of each problem's pixels of x (N, H, W, ...); `fill` where not `real`."""
     x = x.reshape((x.shape[0], -1) + x.shape[3:])
-    extra = (1,) * (x.ndim - 2)
-    got = np.take_along_axis(x, take.reshape(take.shape + extra), axis=1)
-    return np.where(real.reshape(real.shape + extra), got, fill)
+    got = x[np.arange(x.shape[0])[:, None], take]
+    if real.all():  # no padding rows (one problem, or problems of one count)
+        return got
+    return np.where(real.reshape(real.shape + (1,) * (x.ndim - 2)), got, fill)
 
 
 def pixel_views(arrays, target, sqrt_w, background, pixels: int | None = None):
