@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import programs
+from . import programs, shadows
 from .binning import binning_needs, counted_capacities
 from .blend import blend_hard, blend_soft
 from .caches import CAPACITIES, RESERVED, TRACE_COUNTS
@@ -24,7 +24,7 @@ from .clip import clip_faces, unclipped_faces
 from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
                      default_capacities, rasterize_pieces, tile_for, triangle_area2)
 from .scene import Scene
-from .shading import Geometry, scene_geometry, shade
+from .shading import Geometry, scene_geometry, shade, shade_with_needs
 
 __all__ = ["canonicalize", "capacity_key", "grow_until_fits", "rasterize", "rasterize_geometry",
            "render", "render_with_capacities", "reserve_capacities", "shade_and_blend",
@@ -62,7 +62,10 @@ def shade_and_blend(scene: Scene, geometry: Geometry,
                     fragments: Fragments) -> Float[Array, "H W 3"]:
     """Steps 7-8 as a traceable function: `fragments` shaded with `scene`'s materials and
     lights and blended (hard or soft, by `scene.raster.mode`) into an (H, W, 3) image."""
-    colours = shade(scene, geometry, fragments)
+    return _blend(scene, fragments, shade(scene, geometry, fragments))
+
+
+def _blend(scene: Scene, fragments: Fragments, colours: Array) -> Float[Array, "H W 3"]:
     if scene.raster.mode == "soft":
         samples = blend_soft(fragments, colours, scene.background, scene.raster.sigma,
                              scene.raster.gamma, scene.camera.near, scene.camera.far)
@@ -88,6 +91,11 @@ def render_with_capacities(scene: Scene, caps: Capacities):
     TRACE_COUNTS["render"] += 1
     geometry = scene_geometry(scene)
     fragments, stats = rasterize_geometry(scene, geometry, caps)
+    if scene.shadows is not None:  # the shadow binning's needs join the rasterizer's
+        scene = shadows.with_capacities(scene, caps)
+        colours, (pairs, slots) = shade_with_needs(scene, geometry, fragments)
+        stats = stats._replace(shadow_pairs_needed=pairs, shadow_slots_needed=slots)
+        return _blend(scene, fragments, colours), stats
     return shade_and_blend(scene, geometry, fragments), stats
 
 
@@ -165,6 +173,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
                                   tile_for(scene.raster.mode == "soft"))
     elif caps is None:
         caps = counted_capacities(scene)
+    if scene.shadows is not None and not caps.shadow_pairs:
+        caps = shadows.first_capacities(scene, caps)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -195,7 +205,8 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
         return caps
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
     caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
-                         per_tile=max(caps.per_tile, grown(caps.per_tile)))
+                         per_tile=max(caps.per_tile, grown(caps.per_tile)),
+                         shadow_pairs=grown(caps.shadow_pairs) if caps.shadow_pairs else 0)
     CAPACITIES[key] = RESERVED[key] = caps
     return caps
 

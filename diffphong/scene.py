@@ -21,7 +21,8 @@ from jaxtyping import Array, Float
 from .errors import DiffphongError
 from .validate import (ATTENUATION_KEYS, CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS,
                        MATERIAL_KEYS, MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, MAX_SUPERSAMPLING,
-                       OBJECT_KEYS, RASTER_KEYS, SCENE_KEYS, Fields, check_camera_geometry, short)
+                       OBJECT_KEYS, RASTER_KEYS, SCENE_KEYS, SHADOW_KEYS, Fields,
+                       check_camera_geometry, short)
 
 PROJECTIONS = ("perspective", "orthographic")
 SHADINGS = ("phong", "gouraud", "flat")
@@ -145,6 +146,17 @@ class Attenuation(eqx.Module):
     quadratic: Float[Array, ""]
 
 
+class Shadows(eqx.Module):
+    """Shadows (SCENE_FORMAT.md): `bias` (world units) keeps a shadow ray from meeting its own
+    surface; `width` is the soft-shadow width (soft mode only, docs/SCENE_FORMAT.md has the
+    formula). Both are leaves. `pairs` and `slots` are the static capacities of the shadow
+    binning (0: not sized; `render` sizes them from the rasterizer's capacities)."""
+    bias: Float[Array, ""]
+    width: Float[Array, ""]
+    pairs: int = eqx.field(static=True, default=0)
+    slots: int = eqx.field(static=True, default=0)
+
+
 class Scene(eqx.Module):
     """A whole scene as a pytree; see SCENE_FORMAT.md for the meaning of every field.
     At most one of `attenuation_k` (the lecture's 1/(d + k)) and `attenuation` (the general
@@ -162,6 +174,7 @@ class Scene(eqx.Module):
     shading: str = eqx.field(static=True, default="phong")
     cull_backfaces: bool = eqx.field(static=True, default=True)
     attenuation: Attenuation | None = None
+    shadows: Shadows | None = None
 
     @property
     def num_faces(self) -> int:
@@ -247,10 +260,34 @@ def scene_from_dict(data: dict[str, Any], path: str = "<scene>") -> Scene:
     base = os.path.dirname(os.path.abspath(path)) if path != "<scene>" else os.getcwd()
     objects = tuple(_object_from_dict(f, f.obj(o, f"objects[{i}]"), f"objects[{i}]", base)
                     for i, o in enumerate(objects_data))
+    shadows = _shadows_from_value(f, data.get("shadows", None), objects)
     return Scene(background=_float(background), camera=camera, ambient_light=_float(ambient_light),
                  lights=lights, attenuation_k=attenuation_k, raster=raster,
                  objects=objects, width=width, height=height, shading=shading,
-                 cull_backfaces=cull, attenuation=attenuation)
+                 cull_backfaces=cull, attenuation=attenuation, shadows=shadows)
+
+
+def _shadows_from_value(f: Fields, value, objects) -> Shadows | None:
+    """The shadows section: null or false is none, true or {} the defaults (bias 1e-4 times
+    the diagonal of the bounding box of all vertices, width 1e-4)."""
+    from .shadows import MAX_WIDTH, default_bias
+
+    if value is None or value is False:
+        return None
+    if value is True:
+        value = {}
+    if not isinstance(value, dict):
+        f.fail("shadows", f"expected true, false, null or an object ({{\"bias\": b}}), got "
+               f"{short(value)}")
+    f.known_keys(value, "shadows", SHADOW_KEYS)
+    if "bias" in value:
+        bias = f.number(value["bias"], "shadows.bias", lo=0.0)
+    else:
+        bias = default_bias(np.concatenate([np.asarray(o.mesh.vertices, np.float64)
+                                            for o in objects]))
+    width = f.number(value.get("width", 1e-4), "shadows.width", lo=0.0, hi=MAX_WIDTH,
+                     lo_open=True)
+    return Shadows(bias=_float(bias), width=_float(width))
 
 
 def _attenuation_from_dict(f: Fields, att) -> Attenuation | None:
@@ -400,6 +437,8 @@ def scene_to_dict(scene: Scene, folder: str | None = None) -> dict[str, Any]:
         "raster": raster,
         "objects": objects,
     }
+    if scene.shadows is not None:
+        data["shadows"] = {"bias": _list(scene.shadows.bias), "width": _list(scene.shadows.width)}
     if scene.attenuation is not None:  # the general form replaces the shorthand
         a = scene.attenuation
         del data["attenuation_k"]

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import shadows
 from .camera import view_direction
 from .numerics import safe_norm, safe_normalize, safe_pow
 from .raster import Fragments
@@ -104,11 +105,13 @@ def _attenuated(scene: Scene, term: Array, d: Array) -> Array:
     return term
 
 
-def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_index: Array) -> Array:
-    """The attenuated Phong model of SCENE_FORMAT.md at points (..., 3) with unit normals and V."""
+def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_index: Array,
+          visibility: list[Array] | None = None) -> Array:
+    """The attenuated Phong model of SCENE_FORMAT.md at points (..., 3) with unit normals and V.
+    `visibility`: per light, (..., 1) factors of its diffuse and specular terms (shadows)."""
     ambient, diffuse, specular, shininess = _material_arrays(scene, object_index)
     colour = scene.ambient_light * ambient
-    for light in scene.lights:
+    for index, light in enumerate(scene.lights):
         to_light = light.position - points
         d = safe_norm(to_light, keepdims=True)
         l_dir = safe_normalize(to_light)
@@ -118,26 +121,57 @@ def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_
         term = light.intensity * diffuse * jnp.maximum(n_dot_l, 0.0)
         spec = light.intensity * specular * safe_pow(base, shininess[..., None])
         term = term + jnp.where(lit, spec, 0.0)
+        if visibility is not None:
+            term = term * visibility[index]
         colour = colour + _attenuated(scene, term, d)
     return colour
 
 
-def shade(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W K 3"]:
-    """Colour of every fragment by the scene's shading mode (invalid fragments: arbitrary)."""
+def _shaded(scene: Scene, geometry: Geometry, points: Array, normals: Array, object_index: Array,
+            valid: Array | None, needs: list) -> Array:
+    """`phong` at the points, with each light's visibility where the scene has shadows (the
+    shadow binning's needs appended to `needs`)."""
+    visibility = None
+    if scene.shadows is not None:
+        if valid is None:  # every vertex or face centroid
+            valid = jnp.ones(points.shape[:-1], bool)
+        visibility, need = shadows.visibilities(scene, geometry, points, valid)
+        needs.append(need)
+    return phong(scene, points, normals, view_direction(scene.camera, points), object_index,
+                 visibility)
+
+
+def shade_with_needs(scene: Scene, geometry: Geometry, fragments: Fragments):
+    """Colour of every fragment by the scene's shading mode (invalid fragments: arbitrary),
+    and what the shadow binning needed ((pairs, slots); None without shadows)."""
     corners = geometry.faces[fragments.face]  # (H, W, K, 3)
     obj = geometry.face_object[fragments.face]
     b = fragments.bary[..., None]
+    needs = []
     if scene.shading == "phong":
         p = jnp.sum(b * geometry.vertices[corners], -2)
         n = safe_normalize(jnp.sum(b * geometry.vertex_normals[corners], -2))
-        return phong(scene, p, n, view_direction(scene.camera, p), obj)
-    if scene.shading == "gouraud":
+        colours = _shaded(scene, geometry, p, n, obj, fragments.valid, needs)
+    elif scene.shading == "gouraud":
         v = geometry.vertices
-        vc = phong(scene, v, geometry.vertex_normals, view_direction(scene.camera, v),
-                   geometry.vertex_object)
-        return jnp.sum(b * vc[corners], -2)
-    v = geometry.vertices[geometry.faces]
-    centroid = jnp.mean(v, axis=1)
-    normal = safe_normalize(face_normals_unnormalized(geometry.vertices, geometry.faces))
-    fc = phong(scene, centroid, normal, view_direction(scene.camera, centroid), geometry.face_object)
-    return fc[fragments.face]
+        vc = _shaded(scene, geometry, v, geometry.vertex_normals, geometry.vertex_object,
+                     None, needs)
+        colours = jnp.sum(b * vc[corners], -2)
+    else:
+        v = geometry.vertices[geometry.faces]
+        centroid = jnp.mean(v, axis=1)
+        normal = safe_normalize(face_normals_unnormalized(geometry.vertices, geometry.faces))
+        fc = _shaded(scene, geometry, centroid, normal, geometry.face_object,
+                     None, needs)
+        colours = fc[fragments.face]
+    return colours, (needs[0] if needs else None)
+
+
+def shade(scene: Scene, geometry: Geometry, fragments: Fragments) -> Float[Array, "H W K 3"]:
+    """Colour of every fragment by the scene's shading mode (invalid fragments: arbitrary).
+    A shadow binning overflow here (no capacities to grow) stops with an error."""
+    colours, needs = shade_with_needs(scene, geometry, fragments)
+    if needs is not None:
+        colours = eqx.error_if(colours, shadows.overflowed(needs, scene, geometry.faces.shape[0]),
+                               shadows.OVERFLOW_MESSAGE)
+    return colours

@@ -28,7 +28,7 @@ MAX_MAGNITUDE = 1e15
 
 #: Keys of SCENE_FORMAT.md, per section; anything else is warned about.
 SCENE_KEYS = ("image", "camera", "ambient_light", "lights", "attenuation_k", "attenuation",
-              "shading", "cull_backfaces", "raster", "objects")
+              "shading", "cull_backfaces", "raster", "objects", "shadows")
 #: Top-level sections that tools of this project add (`save_scene(..., extra=...)`).
 EXTENSION_SECTIONS = ("fit", "synth", "ground_truth", "metadata", "comment", "description")
 IMAGE_KEYS = ("width", "height", "background")
@@ -38,6 +38,7 @@ RASTER_KEYS = ("mode", "sigma", "gamma", "faces_per_pixel", "supersampling")
 OBJECT_KEYS = ("mesh", "material", "name")
 MATERIAL_KEYS = ("ambient", "diffuse", "specular", "shininess", "specular_model")
 ATTENUATION_KEYS = ("constant", "linear", "quadratic")
+SHADOW_KEYS = ("bias", "width")
 
 
 def short(value) -> str:

@@ -206,14 +206,19 @@ class Scene:
     sigma: float
     gamma: float
     faces_per_pixel: int
+    shadow_bias: float | None = None  # None: no shadows
+    shadow_width: float = 0.0  # soft shadows' width (soft mode)
+    soft: bool = False
 
 
 def parse_scene(scene: dict, base_dir) -> Scene:
     image = scene["image"]
     triangles, normals, materials = [], [], {"ambient": [], "diffuse": [], "specular": [],
                                              "shininess": [], "blinn": []}
+    all_vertices = []
     for obj in scene["objects"]:
         vertices, faces, file_normals = load_obj(Path(base_dir) / obj["mesh"])
+        all_vertices.append(vertices)
         triangles.append(vertices[faces])
         normals.append(corner_normals(vertices, faces, file_normals))
         material = obj["material"]
@@ -235,7 +240,17 @@ def parse_scene(scene: dict, base_dir) -> Scene:
                             for key in ("constant", "linear", "quadratic"))
     else:
         attenuation = None if k is None else (float(k), 1.0, 0.0)
+    shadows = scene.get("shadows", None)
+    if shadows is True:
+        shadows = {}
+    bias = width = None
+    if isinstance(shadows, dict):
+        corners = np.concatenate(all_vertices)
+        diagonal = np.linalg.norm(corners.max(0) - corners.min(0))
+        bias = float(shadows.get("bias", 1e-4 * diagonal))
+        width = float(shadows.get("width", 1e-4))
     return Scene(
+        shadow_bias=bias, shadow_width=width or 0.0, soft=raster.get("mode", "hard") == "soft",
         camera=parse_camera(scene["camera"], image),
         background=triple(image.get("background", 0.0)),
         ambient_light=triple(scene.get("ambient_light", 0.0)),
@@ -281,6 +296,9 @@ def phong_model(scene: Scene, points, normals, face_ids) -> np.ndarray:
         base = np.where(scene.blinn[face_ids][:, None], n_dot_h, r_dot_v)
         diffuse = scene.diffuse[face_ids] * np.maximum(n_dot_l, 0.0)
         spec = np.where(n_dot_l > 0, specular * base**shininess, 0.0)
+        if scene.shadow_bias is not None:
+            visible = visibility(scene, points, position)[:, None]
+            diffuse, spec = diffuse * visible, spec * visible
         if scene.attenuation is None:
             divisor = 1.0
         else:
@@ -288,6 +306,89 @@ def phong_model(scene: Scene, points, normals, face_ids) -> np.ndarray:
             divisor = c + l * distance + q * distance**2
         colour = colour + intensity * (diffuse + spec) / divisor
     return colour
+
+
+def _shadow_hits(points, light_dirs, lo, hi, triangles):
+    """(N, F): does the ray points + t light_dirs meet each triangle, either side, for
+    lo < t < hi (per point)? Moller-Trumbore; a triangle of zero area (det 0) never does."""
+    v0, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    d = light_dirs[:, None, :]
+    pvec = np.cross(d, e2[None])
+    det = np.sum(e1[None] * pvec, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / det
+        tvec = points[:, None, :] - v0[None]
+        b1 = np.sum(tvec * pvec, -1) * inv_det
+        qvec = np.cross(tvec, e1[None])
+        b2 = np.sum(d * qvec, -1) * inv_det
+        t = np.sum(e2[None] * qvec, -1) * inv_det
+        return ((det != 0) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > lo[:, None])
+                & (t < hi[:, None]))
+
+
+def _unit(v):
+    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(length > 0, v / np.where(length > 0, length, 1.0), 0.0)
+
+
+def soft_coverage(points, position, triangles, width):
+    """(N, F) soft-shadow coverage of docs/SCENE_FORMAT.md: sigmoid(delta c^2 / width), c the
+    chord on the unit sphere around the light from the point's direction to the spherical
+    triangle of the corners' directions, delta +1 inside and -1 outside; and (N, F) the
+    parameter lam of the triangle's plane on the segment light -> point (hit at
+    light + lam (point - light)), NaN where the triangle has zero area or its plane holds the
+    light or the segment's direction."""
+    q = _unit(points - position)[:, None, :]  # (N, 1, 3)
+    corners = _unit(triangles - position)[None]  # (1, F, 3, 3)
+    a, b, c = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
+    sign = np.sign(np.sum(a * np.cross(b, c), -1))
+    chord2 = np.full(np.broadcast_shapes(q.shape[:2], a.shape[:2]), np.inf)
+    inside = np.ones_like(chord2, dtype=bool)
+    for u, v in ((a, b), (b, c), (c, a)):
+        n = np.cross(u, v)
+        inside &= sign * np.sum(q * n, -1) >= 0
+        on_circle = _unit(q - np.sum(q * _unit(n), -1, keepdims=True) * _unit(n))
+        within = ((np.sum(np.cross(u, on_circle) * n, -1) >= 0)
+                  & (np.sum(np.cross(on_circle, v) * n, -1) >= 0)
+                  & (np.linalg.norm(n, axis=-1) > 0))
+        to_arc = np.sum((q - on_circle) ** 2, -1)
+        ends = np.minimum(np.sum((q - u) ** 2, -1), np.sum((q - v) ** 2, -1))
+        chord2 = np.minimum(chord2, np.where(within, to_arc, ends))
+    x = np.where(inside, chord2, -chord2) / width
+    coverage = np.where(x >= 0, 1 / (1 + np.exp(-np.abs(x))), np.exp(-np.abs(x)) / (1 + np.exp(-np.abs(x))))
+    rel = triangles - position  # (F, 3, 3)
+    normal = np.cross(rel[:, 1] - rel[:, 0], rel[:, 2] - rel[:, 0])
+    det = np.sum(rel[:, 0] * np.cross(rel[:, 1], rel[:, 2]), -1)
+    nq = (points - position) @ normal.T  # (N, F)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.where((np.linalg.norm(normal, axis=-1) > 0) & (det != 0) & (nq != 0),
+                       det / nq, np.nan)
+    return coverage, lam
+
+
+def visibility(scene: Scene, points, position, chunk: int = 512) -> np.ndarray:
+    """The page's shadow rays from points (N, 3) to a light: 1 where no triangle of the
+    scene (every object, either side) meets P + t L with bias < t < d - bias, else 0. In
+    soft mode the product of (1 - coverage) over the triangles whose plane the segment meets
+    within the same window and whose coverage exceeds 1e-4 (docs/SCENE_FORMAT.md)."""
+    out = np.ones(len(points))
+    b = scene.shadow_bias
+    for start in range(0, len(points), chunk):
+        p = points[start:start + chunk]
+        to_light = position - p
+        d = np.linalg.norm(to_light, axis=-1)
+        if scene.soft:
+            coverage, lam = soft_coverage(p, position, scene.triangles, scene.shadow_width)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                window = (lam > b / d[:, None]) & (lam < 1 - b / d[:, None])
+            take = window & (coverage > COVERAGE_MIN) & (d[:, None] > 2 * b)
+            out[start:start + chunk] = np.prod(np.where(take, 1 - coverage, 1.0), -1)
+        else:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                dirs = to_light / d[:, None]
+            hits = _shadow_hits(p, dirs, np.full(len(p), b), d - b, scene.triangles)
+            out[start:start + chunk] = np.where(hits.any(-1), 0.0, 1.0)
+    return out
 
 
 def shade(scene: Scene, face_ids: np.ndarray, barycentrics: np.ndarray) -> np.ndarray:
