@@ -56,13 +56,15 @@ class Capacities(NamedTuple):
     """Static capacities of the binning stage (rounded to powers of two to limit recompiles),
     the tile side, and whether any face may cross the near or far plane (if none does, each
     face is one piece and clipping is skipped; a crossing face is reported as an overflow).
-    `shadow_pairs` and `shadow_slots` are the shadow binning's (diffphong/shadows.py; 0
+    `shadow_pairs`, `shadow_wide` and `shadow_slots` are the shadow binning's (pairs,
+    triangles not inside one cube face, soft occluders per point: diffphong/shadows.py; 0
     without shadows)."""
     pairs: int
     per_tile: int
     tile: int = TILE
     clip: bool = True
     shadow_pairs: int = 0
+    shadow_wide: int = 0
     shadow_slots: int = 0
 
 
@@ -73,12 +75,14 @@ class RasterStats(NamedTuple):
     per_tile_needed: Array
     crossing: Array | int = 0
     shadow_pairs_needed: Array | int = 0
+    shadow_wide_needed: Array | int = 0
     shadow_slots_needed: Array | int = 0
 
     def overflow(self, caps: Capacities) -> Array:
         over = (self.pairs_needed > caps.pairs) | (self.per_tile_needed > caps.per_tile)
         if caps.shadow_pairs:
             over = over | (self.shadow_pairs_needed > caps.shadow_pairs) \
+                | (self.shadow_wide_needed > caps.shadow_wide) \
                 | (self.shadow_slots_needed > caps.shadow_slots)
         return over if caps.clip else over | (self.crossing > 0)
 
@@ -413,12 +417,12 @@ def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
     pairs = max(caps.pairs, _pow2(int(int(stats.pairs_needed) * 1.25) + 1))
     per_tile = max(caps.per_tile, _pow2(int(int(stats.per_tile_needed) * 1.25) + 1), _pow2(k))
     clip = caps.clip or bool(int(stats.crossing) > 0)
-    shadow_pairs, shadow_slots = caps.shadow_pairs, caps.shadow_slots
-    if shadow_pairs:
-        shadow_pairs = max(shadow_pairs, _pow2(int(int(stats.shadow_pairs_needed) * 1.25) + 1))
-        shadow_slots = max(shadow_slots, _pow2(int(stats.shadow_slots_needed)))
-    return Capacities(pairs=pairs, per_tile=per_tile, tile=caps.tile, clip=clip,
-                      shadow_pairs=shadow_pairs, shadow_slots=shadow_slots)
+    shadow = caps[4:]
+    if caps.shadow_pairs:  # grown as the rasterizer's, the soft slots to the next power of 2
+        shadow = (max(caps.shadow_pairs, _pow2(int(int(stats.shadow_pairs_needed) * 1.25) + 1)),
+                  max(caps.shadow_wide, _pow2(int(int(stats.shadow_wide_needed) * 1.25) + 1)),
+                  max(caps.shadow_slots, _pow2(int(stats.shadow_slots_needed))))
+    return Capacities(pairs, per_tile, caps.tile, clip, *shadow)
 
 
 def _pow2(n: int) -> int:

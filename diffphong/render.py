@@ -93,8 +93,9 @@ def render_with_capacities(scene: Scene, caps: Capacities):
     fragments, stats = rasterize_geometry(scene, geometry, caps)
     if scene.shadows is not None:  # the shadow binning's needs join the rasterizer's
         scene = shadows.with_capacities(scene, caps)
-        colours, (pairs, slots) = shade_with_needs(scene, geometry, fragments)
-        stats = stats._replace(shadow_pairs_needed=pairs, shadow_slots_needed=slots)
+        colours, (pairs, wide, slots) = shade_with_needs(scene, geometry, fragments)
+        stats = stats._replace(shadow_pairs_needed=pairs, shadow_wide_needed=wide,
+                               shadow_slots_needed=slots)
         return _blend(scene, fragments, colours), stats
     return shade_and_blend(scene, geometry, fragments), stats
 
@@ -206,7 +207,8 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
     caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
                          per_tile=max(caps.per_tile, grown(caps.per_tile)),
-                         shadow_pairs=grown(caps.shadow_pairs) if caps.shadow_pairs else 0)
+                         shadow_pairs=grown(caps.shadow_pairs) if caps.shadow_pairs else 0,
+                         shadow_wide=grown(caps.shadow_wide) if caps.shadow_wide else 0)
     CAPACITIES[key] = RESERVED[key] = caps
     return caps
 

@@ -149,11 +149,12 @@ class Attenuation(eqx.Module):
 class Shadows(eqx.Module):
     """Shadows (SCENE_FORMAT.md): `bias` (world units) keeps a shadow ray from meeting its own
     surface; `width` is the soft-shadow width (soft mode only, docs/SCENE_FORMAT.md has the
-    formula). Both are leaves. `pairs` and `slots` are the static capacities of the shadow
-    binning (0: not sized; `render` sizes them from the rasterizer's capacities)."""
+    formula). Both are leaves. `pairs`, `wide` and `slots` are the static capacities of the
+    shadow binning (0: not sized; `render` sizes them with the rasterizer's capacities)."""
     bias: Float[Array, ""]
     width: Float[Array, ""]
     pairs: int = eqx.field(static=True, default=0)
+    wide: int = eqx.field(static=True, default=0)
     slots: int = eqx.field(static=True, default=0)
 
 

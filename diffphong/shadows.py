@@ -44,6 +44,8 @@ from .raster import _sort_pairs
 
 #: tiles per side of each of the six cube faces around a light
 GRID = 64
+#: levels of the distance bounds that order each tile's triangles
+BOUND_LEVELS = (1 << 15) - 1
 #: the frusta of the cube faces are widened by this much (face units), and every box too, so
 #: that a direction on a face's border, or rounded across it, finds its triangles
 SLACK = 1e-3
@@ -69,152 +71,221 @@ def default_bias(vertices: np.ndarray) -> float:
 # ----------------------------------------------------------------------------- binning
 
 
-def _face_frame(dirs, face: int, xp):
-    """Directions (..., 3) in cube face `face`'s frame: (x, y, z) with z along its axis."""
-    axis, sign = face // 2, 1.0 - 2.0 * (face % 2)
-    return dirs[..., (axis + 1) % 3], dirs[..., (axis + 2) % 3], sign * dirs[..., axis]
+#: per cube face (+x, -x, +y, -y, +z, -z): which axes are its x, y and z, and z's sign
+_FRAME_AXES = np.array([[(a + 1) % 3, (a + 2) % 3, a] for a in (0, 0, 1, 1, 2, 2)])
+_FRAME_SIGNS = np.array([[1.0, 1.0, 1.0 - 2.0 * (f % 2)] for f in range(6)])
 
 
 def _corner_ray_hits(x, y, z, k, xp):
-    """Whether the four corner rays (+-k, +-k, 1) of a face's frustum meet each triangle
-    (corners x, y, z: (F, 3) in the face's frame), either side, beyond the light."""
-    hits = []
-    o = [(x[:, i], y[:, i], z[:, i]) for i in range(3)]
+    """Whether the four corner rays (+-k, +-k, 1) of each face's frustum meet each triangle
+    (corners x, y, z: (6, F, 3) in the faces' frames), either side, beyond the light: (6, F, 4)."""
+    o = [(x[..., i], y[..., i], z[..., i]) for i in range(3)]
     e1 = tuple(o[1][i] - o[0][i] for i in range(3))
     e2 = tuple(o[2][i] - o[0][i] for i in range(3))
     s = tuple(-o[0][i] for i in range(3))
     q = _cross(s, e1)
-    for sx in (-k, k):
-        for sy in (-k, k):
-            d = (sx, sy, 1.0)
-            p = _cross(d, e2)
-            det = _dot(e1, p)
-            ok = det != 0
-            inv = 1.0 / xp.where(ok, det, 1.0)
-            b1 = _dot(s, p) * inv
-            b2 = _dot(d, q) * inv
-            t = _dot(e2, q) * inv
-            hits.append(ok & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0))
-    return hits
+    hits = []
+    for sx, sy in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
+        d = (sx * k, sy * k, 1.0)
+        p = _cross(d, e2)
+        det = _dot(e1, p)
+        ok = det != 0
+        inv = 1.0 / xp.where(ok, det, 1.0)
+        b1 = _dot(s, p) * inv
+        b2 = _dot(d, q) * inv
+        t = _dot(e2, q) * inv
+        hits.append(ok & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0))
+    return xp.stack(hits, -1)
 
 
 def face_boxes(dirs, margin, xp=jnp):
     """Per cube face (6) and triangle (F): the tile box [tx0, tx1] x [ty0, ty1] of the
     triangle's directions (corners `dirs` (F, 3, 3), light at the origin) widened by `margin`
-    (face units), and whether it is on that face at all. Works on NumPy (host counts) and JAX."""
+    (radians), and whether it is on that face at all. NumPy (host counts) or JAX."""
     k = 1.0 + SLACK + 4.0 * margin
     pad = SLACK + 4.0 * margin
-    boxes = []
-    for face in range(6):
-        x, y, z = _face_frame(dirs, face, xp)
-        cand_u, cand_v, cand_ok = [], [], []
+    frame = dirs[:, :, _FRAME_AXES]  # (F, 3, 6, 3)
+    frame = xp.moveaxis(frame, 2, 0) * _FRAME_SIGNS[:, None, None, :]  # (6, F, 3, 3)
+    x, y, z = frame[..., 0], frame[..., 1], frame[..., 2]  # (6, F, 3) per corner
+    # the clipped polygon's possible corners: the triangle's corners, its edges' crossings
+    # of the frustum's planes a x + b y - k z = 0, and the frustum's corner rays
+    xn, yn, zn = (xp.roll(w, -1, axis=-1) for w in (x, y, z))  # each edge's other end
+    px, py, pz, pok = [x], [y], [z], [xp.ones(x.shape, bool)]
+    for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        gi, gj = a * x + b * y - k * z, a * xn + b * yn - k * zn
+        cross = (gi * gj <= 0) & (gi != gj)
+        t = gi / xp.where(cross, gi - gj, 1.0)
+        px.append(x + t * (xn - x))
+        py.append(y + t * (yn - y))
+        pz.append(z + t * (zn - z))
+        pok.append(cross)
+    px, py, pz, pok = (xp.concatenate(w, -1) for w in (px, py, pz, pok))  # (6, F, 15)
+    tol = k * (1 + 1e-6)
+    pok = pok & (pz > 0) & (xp.abs(px) <= tol * pz) & (xp.abs(py) <= tol * pz)
+    safe = xp.where(pok, pz, 1.0)
+    u, v = xp.clip(px / safe, -k, k), xp.clip(py / safe, -k, k)
+    hits = _corner_ray_hits(x, y, z, k, xp)  # (6, F, 4)
+    cu = xp.broadcast_to(xp.asarray([-1.0, -1.0, 1.0, 1.0]) * k, hits.shape)
+    cv = xp.broadcast_to(xp.asarray([-1.0, 1.0, -1.0, 1.0]) * k, hits.shape)
+    u, v, ok = (xp.concatenate(w, -1) for w in ((u, cu), (v, cv), (pok, hits)))
+    any_ok = xp.any(ok, -1)
+    tile = lambda w: xp.clip(xp.floor((xp.where(any_ok, w, 0.0) + 1.0) * (GRID / 2.0)),
+                             0, GRID - 1).astype(np.int32)
+    return (tile(xp.min(xp.where(ok, u, np.inf), -1) - pad),
+            tile(xp.max(xp.where(ok, u, -np.inf), -1) + pad),
+            tile(xp.min(xp.where(ok, v, np.inf), -1) - pad),
+            tile(xp.max(xp.where(ok, v, -np.inf), -1) + pad), any_ok)  # each (6, F)
 
-        def add(px, py, pz, ok):
-            inside = (pz > 0) & (xp.abs(px) <= k * pz * (1 + 1e-6)) & \
-                     (xp.abs(py) <= k * pz * (1 + 1e-6))
-            ok = ok & inside
-            safe = xp.where(ok, pz, 1.0)
-            cand_u.append(xp.clip(px / safe, -k, k))
-            cand_v.append(xp.clip(py / safe, -k, k))
-            cand_ok.append(ok)
 
-        for i in range(3):
-            add(x[:, i], y[:, i], z[:, i], xp.ones(x.shape[:1], bool))
-        for i in range(3):
-            j = (i + 1) % 3
-            for plane in ((1, 0), (-1, 0), (0, 1), (0, -1)):  # a x + b y - k z = 0
-                g = lambda n: plane[0] * x[:, n] + plane[1] * y[:, n] - k * z[:, n]
-                gi, gj = g(i), g(j)
-                cross = (gi * gj <= 0) & (gi != gj)
-                t = gi / xp.where(cross, gi - gj, 1.0)
-                add(x[:, i] + t * (x[:, j] - x[:, i]), y[:, i] + t * (y[:, j] - y[:, i]),
-                    z[:, i] + t * (z[:, j] - z[:, i]), cross)
-        corners = [(-k, -k), (-k, k), (k, -k), (k, k)]
-        for (cu, cv), hit in zip(corners, _corner_ray_hits(x, y, z, k, xp)):
-            cand_u.append(xp.full(x.shape[:1], cu))
-            cand_v.append(xp.full(x.shape[:1], cv))
-            cand_ok.append(hit)
-        u, v, ok = xp.stack(cand_u, -1), xp.stack(cand_v, -1), xp.stack(cand_ok, -1)
-        lo_u = xp.min(xp.where(ok, u, np.inf), -1) - pad
-        hi_u = xp.max(xp.where(ok, u, -np.inf), -1) + pad
-        lo_v = xp.min(xp.where(ok, v, np.inf), -1) - pad
-        hi_v = xp.max(xp.where(ok, v, -np.inf), -1) + pad
-        any_ok = xp.any(ok, -1)
-        tile = lambda w: xp.clip(xp.floor((xp.where(any_ok, w, 0.0) + 1.0) * (GRID / 2.0)),
-                                 0, GRID - 1).astype(np.int32)
-        boxes.append((tile(lo_u), tile(hi_u), tile(lo_v), tile(hi_v), any_ok))
-    return [xp.stack([b[i] for b in boxes]) for i in range(5)]  # each (6, F)
+def _tile(w, ok, xp):
+    return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (GRID / 2.0)), 0,
+                   GRID - 1).astype(np.int32)
+
+
+def _major_face(q, xp):
+    """The cube face of directions q (..., 3): the largest axis (the lower axis on a tie),
+    its sign (+ first on a tie, the face 2 axis + (negative))."""
+    a = xp.abs(q)
+    axis = xp.where((a[..., 0] >= a[..., 1]) & (a[..., 0] >= a[..., 2]), 0,
+                    xp.where(a[..., 1] >= a[..., 2], 1, 2))
+    major = xp.take_along_axis(q, axis[..., None], -1)[..., 0]
+    return (2 * axis + (major < 0)).astype(np.int32)
 
 
 def point_tiles(q: Array) -> Array:
-    """The tile of each direction q (N, 3) from the light: its cube face (largest axis, the
-    positive side first on a tie) and the tile of (u, v) on it."""
-    a = jnp.abs(q)
-    axis = jnp.where((a[:, 0] >= a[:, 1]) & (a[:, 0] >= a[:, 2]), 0,
-                     jnp.where(a[:, 1] >= a[:, 2], 1, 2))
-    major = jnp.take_along_axis(q, axis[:, None], 1)[:, 0]
-    face = 2 * axis + (major < 0)
-    x = jnp.take_along_axis(q, ((axis + 1) % 3)[:, None], 1)[:, 0]
-    y = jnp.take_along_axis(q, ((axis + 2) % 3)[:, None], 1)[:, 0]
-    z = jnp.abs(major)
+    """The tile of each direction q (N, 3) from the light: its cube face and the tile of
+    (u, v) on it."""
+    face = _major_face(q, jnp)
+    frame = jnp.take_along_axis(q, jnp.asarray(_FRAME_AXES)[face], -1) * \
+        jnp.asarray(_FRAME_SIGNS, q.dtype)[face]
+    z = frame[:, 2]
     safe = jnp.where(z > 0, z, 1.0)
-    tile = lambda w: jnp.clip(jnp.floor((jnp.clip(w / safe, -1, 1) + 1.0) * (GRID / 2.0)),
-                              0, GRID - 1).astype(jnp.int32)
-    return (face * GRID + tile(y)) * GRID + tile(x)
+    ok = jnp.ones(z.shape, bool)
+    tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp)
+    return (face * GRID + tile(frame[:, 1])) * GRID + tile(frame[:, 0])
+
+
+def _fast_boxes(dirs, margin, xp):
+    """Triangles whose corners all lie well inside one cube face's frustum (the common
+    case): that face, the tile box of the corners' projections (the frustum is a convex cone,
+    so the whole triangle projects inside it) and whether the triangle is such a one."""
+    shrink = 1.0 - SLACK - 4.0 * margin
+    pad = SLACK + 4.0 * margin
+    face = _major_face(dirs[:, 0], xp)  # (F,)
+    idx = xp.asarray(_FRAME_AXES)[face][:, None, :] + xp.zeros(dirs.shape, np.int32)
+    frame = xp.take_along_axis(dirs, idx, -1) * xp.asarray(_FRAME_SIGNS, dirs.dtype)[face][:, None, :]
+    x, y, z = frame[..., 0], frame[..., 1], frame[..., 2]
+    fast = xp.all((z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z), -1)
+    safe = xp.where(fast[:, None], z, 1.0)
+    u, v = x / safe, y / safe
+    box = (_tile(u.min(-1) - pad, fast, xp), _tile(u.max(-1) + pad, fast, xp),
+           _tile(v.min(-1) - pad, fast, xp), _tile(v.max(-1) + pad, fast, xp))
+    return face, box, fast
+
+
+def distance_bounds(dirs, soft: bool, xp=jnp):
+    """A lower bound of the distance from the light to each triangle (corners `dirs` from the
+    light), or for soft visibility to its plane: a triangle farther than d - bias cannot
+    shade a point at distance d."""
+    a, b, c = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+    normal = xp.cross(b - a, c - a)
+    length = xp.sqrt(xp.sum(normal * normal, -1))
+    plane = xp.abs(xp.sum(normal * a, -1)) / xp.where(length > 0, length, 1.0)
+    if soft:
+        return plane
+    corner = xp.min(xp.sqrt(xp.sum(dirs * dirs, -1)), -1)
+    edge = xp.sqrt(xp.max(xp.stack([xp.sum((b - a) ** 2, -1), xp.sum((c - b) ** 2, -1),
+                                    xp.sum((a - c) ** 2, -1)], -1), -1))
+    return xp.maximum(plane, corner - edge)
 
 
 def pair_count(tx0, tx1, ty0, ty1, ok, xp=jnp):
     return xp.where(ok, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0)
 
 
-def soft_margin(width) -> Array:
+def soft_margin(width):
     """The angular margin (radians, >= the chord) within which a coverage exceeds 1e-4."""
-    chord = jnp.sqrt(width * COVERAGE_LOGIT)
-    return 2.0 * jnp.arcsin(jnp.minimum(chord / 2.0, 1.0))
+    chord = (width * COVERAGE_LOGIT) ** 0.5
+    return 2.0 * np.arcsin(np.minimum(chord / 2.0, 1.0)) if isinstance(chord, float) else \
+        2.0 * jnp.arcsin(jnp.minimum(chord / 2.0, 1.0))
 
 
-def host_pairs_needed(scene, vertices: np.ndarray, faces: np.ndarray) -> int:
-    """The (tile, triangle) pairs every light of a concrete scene needs (NumPy float64)."""
+def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
+    """The (tile, triangle) pairs and the wide triangles (not inside one cube face) that the
+    lights of a concrete scene need, the largest over its lights (NumPy float64)."""
     soft = scene.raster.mode == "soft"
-    total = 0
+    margin = soft_margin(float(scene.shadows.width)) if soft else 0.0
+    pairs = wide = 0
     for light in scene.lights:
         dirs = vertices[faces] - np.asarray(light.position, np.float64)
-        margin = float(soft_margin(float(scene.shadows.width))) if soft else 0.0
-        total = max(total, int(pair_count(*face_boxes(dirs, margin, np), xp=np).sum()))
-    return total
+        _, box, fast = _fast_boxes(dirs, margin, np)
+        general = face_boxes(dirs[~fast], margin, np)
+        total = int(pair_count(*box, fast, xp=np).sum()) + int(pair_count(*general, xp=np).sum())
+        pairs, wide = max(pairs, total), max(wide, int(np.sum(~fast)))
+    return pairs, wide
 
 
 class Bins(eqx.Module):
-    """Triangles binned around one light: per tile its run in `face` (sorted pairs)."""
-    face: Array  # (pairs,) triangle of each sorted pair
+    """Triangles binned around one light: per tile its run in the sorted pairs, nearest
+    first: the `face` of each pair and its `bound` (ascending in each run)."""
     start: Array  # (tiles + 1,)
     count: Array  # (tiles + 1,)
+    face: Array  # (pairs,)
+    bound: Array  # (pairs,) a lower bound of the distance from the light to the face
     needed: Array  # () pairs needed
+    wide_needed: Array  # () triangles of the general path
 
 
-def bin_faces(dirs: Array, margin: Array, capacity: int) -> Bins:
+def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
+              soft: bool) -> Bins:
     """Sorted (tile, triangle) pairs of the triangles (corners `dirs` from the light)."""
     num_faces = dirs.shape[0]
-    tx0, tx1, ty0, ty1, ok = face_boxes(dirs, margin)
-    tx0, tx1, ty0, ty1, ok = (a.reshape(-1) for a in (tx0, tx1, ty0, ty1, ok))
+    # nearest first, by a bound rounded down to 1 / 2^16 of the largest (still a lower bound,
+    # and ascending in rank): one sort of packed int32 keys, not an argsort of floats
+    bound = distance_bounds(dirs, soft)
+    top = jnp.maximum(jnp.max(bound), 1e-30)
+    level = jnp.clip(jnp.floor(bound / top * BOUND_LEVELS), 0, BOUND_LEVELS).astype(jnp.int32)
+    level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
+                               num_faces - 1)
+    dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
+    cube, box, fast = _fast_boxes(dirs, margin, jnp)
+    wide_needed = jnp.sum(~fast)
+    (wide,) = jnp.nonzero(~fast, size=wide_capacity, fill_value=0)
+    general = face_boxes(dirs[wide], margin)  # (6, wide_capacity) each
+    in_use = jnp.arange(wide_capacity) < wide_needed
+    tx0, tx1, ty0, ty1 = (jnp.concatenate([f, g.reshape(-1)]) for f, g in zip(box, general))
+    ok = jnp.concatenate([fast, (general[4] & in_use[None]).reshape(-1)])
+    item_cube = jnp.concatenate([cube, jnp.repeat(jnp.arange(6, dtype=jnp.int32),
+                                                  wide_capacity)])
+    item_rank = jnp.concatenate([jnp.arange(num_faces, dtype=jnp.int32),
+                                 jnp.tile(wide.astype(jnp.int32), 6)])
     span = tx1 - tx0 + 1
     count = pair_count(tx0, tx1, ty0, ty1, ok)
     ends = jnp.cumsum(count)
     total = ends[-1]
     num_tiles = 6 * GRID * GRID
     q = jnp.arange(capacity, dtype=jnp.int32)
-    # item of each pair slot: searchsorted(ends, q, "right") as a cumulative histogram
+    # the item of each pair slot: searchsorted(ends, q, "right") as a cumulative histogram
     hist = jnp.zeros(capacity + 1, jnp.int32).at[jnp.minimum(ends, capacity)].add(1)
-    item = jnp.minimum(jnp.cumsum(hist[:-1]), 6 * num_faces - 1).astype(jnp.int32)
+    item = jnp.minimum(jnp.cumsum(hist[:-1]), ends.shape[0] - 1).astype(jnp.int32)
     local = q - (ends[item] - count[item])
-    cube = item // num_faces
-    tile = (cube * GRID + ty0[item] + local // span[item]) * GRID + tx0[item] + local % span[item]
+    tile = ((item_cube[item] * GRID + ty0[item] + local // span[item]) * GRID
+            + tx0[item] + local % span[item])
     tile = jnp.where(q < total, tile, num_tiles).astype(jnp.int32)
-    tile, item = _sort_pairs(tile, item, num_tiles, 6 * num_faces - 1)
-    needed = jnp.zeros(num_tiles + 1, jnp.int32).at[tile].add(1)
+    # a tile is on one cube face and a triangle is there once: (tile, rank) pairs are unique
+    tile, rank = _sort_pairs(tile, item_rank[item], num_tiles, num_faces - 1)
+    # pairs per tile from the boxes (a 2-D difference array per cube face: four scatters of
+    # the items instead of one of the pairs), and where each tile's run starts
+    diff = jnp.zeros((6, GRID + 1, GRID + 1), jnp.int32)
+    one = ok.astype(jnp.int32)
+    for ty, tx, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1),
+                         (ty1 + 1, tx1 + 1, 1)):
+        diff = diff.at[item_cube, ty, tx].add(sign * one)
+    needed = jnp.cumsum(jnp.cumsum(diff, 1), 2)[:, :GRID, :GRID].reshape(-1)
+    needed = jnp.concatenate([needed, jnp.zeros((1,), jnp.int32)])
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
-    needed = needed.at[num_tiles].set(0)
-    return Bins(face=item % num_faces, start=start, count=needed, needed=total)
+    return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
+                needed=total, wide_needed=wide_needed)
 
 
 # ----------------------------------------------------------------------------- hard
@@ -240,51 +311,79 @@ def _segment_hits(origin, direction, lo, hi, tri):
 
 
 def _by_work(counts: Array):
-    """Points ordered by their tile's count, busiest first, padded to whole chunks."""
+    """Points ordered by their count of candidates, busiest first, padded to whole chunks,
+    and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""
     n = counts.shape[0]
     chunks = -(-n // CHUNK)
-    order = jnp.argsort(-counts).astype(jnp.int32)
+    top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
+    _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
+                           top, n - 1)
     pad = chunks * CHUNK - n
     order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
     work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
-    return order, work, chunks
+    return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
 
 
-def hard_occluded(points, valid, light_position, vertices, faces, bias, capacity):
-    """Occlusion (N,) bool of the points' rays to the light, and the pairs needed."""
+def _points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
+    """What both loops need: the bins, each point's direction and distance from the light,
+    its tile's start and count, the distance within which a triangle may shade it, and the
+    work order."""
+    capacity, wide_capacity = caps
+    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
+    q = points - light_position
+    d = jnp.sqrt(jnp.sum(q * q, -1))
+    tile = point_tiles(q)
+    limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
+    first = bins.start[tile]
+    counts = jnp.where(valid & (d > 2 * bias), bins.count[tile], 0)
+    order, work, chunk_max = _by_work(counts)
+    return bins, q, d, first, limit, order, work, chunk_max
+
+
+def _candidates(bins, base, cnt, limit, j, capacity):
+    """The j-th triangle of each point's tile, and whether it is near enough to count (a
+    tile's triangles come nearest first, so a point is done at its first that is not)."""
+    slot = jnp.minimum(base + j, capacity - 1)
+    return bins.face[slot], (j < cnt) & (bins.bound[slot] < limit)
+
+
+def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
+    """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
+    capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
-    bins = bin_faces(tri - light_position, jnp.zeros((), points.dtype), capacity)
+    bins, q, d, first, limit, order, work, chunk_max = _points_setup(
+        points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False)
     table = tri.reshape(-1, 9)
-    to_light = light_position - points
-    d = jnp.sqrt(jnp.sum(to_light * to_light, -1))
-    direction = to_light / jnp.where(d > 0, d, 1.0)[:, None]
-    tile = point_tiles(points - light_position)
-    counts = jnp.where(valid & (d > 2 * bias), bins.count[tile], 0)
-    order, work, chunks = _by_work(counts)
-    first = bins.start[tile]
+    direction = -q / jnp.where(d > 0, d, 1.0)[:, None]
 
     def one_chunk(c, hit):
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
-        cnt, base = work[c * CHUNK + jnp.arange(CHUNK)], first[ids]
+        cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
+        base, near = first[ids], limit[ids]
         origin = [points[ids, i] for i in range(3)]
         dirn = [direction[ids, i] for i in range(3)]
         hi = d[ids] - bias
 
-        def one(j, acc):
-            face = bins.face[jnp.minimum(base + j, capacity - 1)]
-            tri_j = [table[face, i] for i in range(9)]
-            return acc | ((j < cnt) & _segment_hits(origin, dirn, bias, hi, tri_j))
+        def one(state):
+            j, acc, _ = state
+            face, live = _candidates(bins, base, cnt, near, j, capacity)
+            acc = acc | (live & _segment_hits(origin, dirn, bias, hi,
+                                              [table[face, i] for i in range(9)]))
+            return j + 1, acc, jnp.any(live & ~acc)
 
-        chunk_hit = jax.lax.fori_loop(0, work[c * CHUNK], one, jnp.zeros(CHUNK, bool))
+        # until every point of the chunk is shadowed or has no nearer triangle left
+        _, chunk_hit, _ = jax.lax.while_loop(
+            lambda s: (s[0] < chunk_max[c]) & s[2], one,
+            (jnp.int32(0), jnp.zeros(CHUNK, bool), jnp.bool_(True)))
         return hit.at[ids].max(chunk_hit)
 
     hit = jnp.zeros(points.shape[0], bool)
     _, hit = jax.lax.while_loop(
-        lambda s: (s[0] < chunks) & (work[jnp.minimum(s[0], chunks - 1) * CHUNK] > 0),
+        lambda s: (s[0] < chunk_max.shape[0]) & (chunk_max[jnp.minimum(s[0], chunk_max.shape[0] - 1)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), hit))
-    return hit, bins.needed
+    return hit, (bins.needed, bins.wide_needed)
 
 
 # ----------------------------------------------------------------------------- soft
@@ -345,100 +444,104 @@ def _sigmoid(x):
     return jax.nn.sigmoid(x)
 
 
-def soft_visibility(points, valid, light_position, vertices, faces, bias, width, capacity, slots):
-    """Soft visibility (N,) in [0, 1] (differentiable), and the pairs and slots needed."""
+def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
+    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
     s_points, s_light, s_tri, s_bias, s_width = (sg(a) for a in (points, light_position, tri,
                                                                  bias, width))
-    margin = soft_margin(s_width)
-    bins = bin_faces(s_tri - s_light, margin, capacity)
+    capacity = caps[0]
+    bins, q_all, d, first, limit, order, work, chunk_max = _points_setup(
+        s_points, valid, s_light, s_tri, s_bias, soft_margin(s_width), caps, True)
     table = s_tri.reshape(-1, 9)
-    q_all = s_points - s_light
-    d = jnp.sqrt(jnp.sum(q_all * q_all, -1))
-    tile = point_tiles(q_all)
-    counts = jnp.where(valid & (d > 2 * s_bias), bins.count[tile], 0)
-    order, work, chunks = _by_work(counts)
-    first = bins.start[tile]
     threshold = -s_width * COVERAGE_LOGIT
     none = jnp.int32(-1)
+    light = [s_light[i] for i in range(3)]
 
     def one_chunk(c, state):
         kept, used = state
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
-        cnt, base = work[c * CHUNK + jnp.arange(CHUNK)], first[ids]
+        cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
+        base, near = first[ids], limit[ids]
         q = [q_all[ids, i] for i in range(3)]
         lam_lo, lam_hi = s_bias / d[ids], 1.0 - s_bias / d[ids]
-        light = [s_light[i] for i in range(3)]
 
-        def one(j, carry):
-            buf, n = carry
-            face = bins.face[jnp.minimum(base + j, capacity - 1)]
+        def one(carry):
+            j, buf, n, _ = carry
+            face, live = _candidates(bins, base, cnt, near, j, capacity)
             signed, lam, ok = coverage_terms(q, [table[face, i] for i in range(9)], light)
-            take = (j < cnt) & ok & (lam > lam_lo) & (lam < lam_hi) & (signed > threshold)
+            take = live & ok & (lam > lam_lo) & (lam < lam_hi) & (signed > threshold)
             buf = tuple(jnp.where(take & (n == s), face, b) for s, b in enumerate(buf))
-            return buf, n + take
+            return j + 1, buf, n + take, jnp.any(live)
 
-        init = (tuple(jnp.full(CHUNK, none) for _ in range(slots)), jnp.zeros(CHUNK, jnp.int32))
-        buf, n = jax.lax.fori_loop(0, work[c * CHUNK], one, init)
+        init = (jnp.int32(0), tuple(jnp.full(CHUNK, none) for _ in range(slots)),
+                jnp.zeros(CHUNK, jnp.int32), jnp.bool_(True))
+        _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c]) & s[3], one, init)
         kept = kept.at[ids].set(jnp.stack(buf, -1))
         return kept, used.at[ids].max(n)
 
     kept = jnp.full((points.shape[0], slots), none)
     used = jnp.zeros(points.shape[0], jnp.int32)
     _, (kept, used) = jax.lax.while_loop(
-        lambda s: (s[0] < chunks) & (work[jnp.minimum(s[0], chunks - 1) * CHUNK] > 0),
+        lambda s: (s[0] < chunk_max.shape[0]) & (chunk_max[jnp.minimum(s[0], chunk_max.shape[0] - 1)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), (kept, used)))
     # the kept triangles' coverage, differentiably (in the receiver, the occluder, the light)
-    face = jnp.maximum(kept, 0)
-    occ = tri[face]  # (N, S, 3, 3)
+    occ = tri[jnp.maximum(kept, 0)]  # (N, S, 3, 3)
     q = [points[:, None, i] - light_position[i] for i in range(3)]
     signed, lam, ok = coverage_terms(q, [occ[..., i // 3, i % 3] for i in range(9)],
                                      [light_position[i] for i in range(3)])
-    dd = sg(jnp.sqrt(jnp.sum(q_all * q_all, -1)))[:, None]
-    window = (sg(lam) > s_bias / jnp.maximum(dd, 1e-30)) & (sg(lam) < 1.0 - s_bias / jnp.maximum(dd, 1e-30))
-    take = (kept >= 0) & ok & window
-    cover = jnp.where(take, _sigmoid(signed / width), 0.0)
-    return jnp.prod(1.0 - cover, -1), bins.needed, jnp.max(used, initial=0)
+    dd = jnp.maximum(d, 1e-30)[:, None]
+    lam = sg(lam)
+    take = (kept >= 0) & ok & (lam > s_bias / dd) & (lam < 1.0 - s_bias / dd)
+    # double where: a dropped slot's coverage is neither used nor differentiated
+    cover = jnp.where(take, jax.nn.sigmoid(jnp.where(take, signed, 0.0) / width), 0.0)
+    return jnp.prod(1.0 - cover, -1), (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
 
 
 # ----------------------------------------------------------------------------- shading
 
 
-def default_capacity(num_faces: int) -> int:
-    """A first guess of the pairs, for a trace that nothing was counted for."""
-    return 1 << max(12, int(8 * num_faces - 1).bit_length())
+def default_capacities(num_faces: int) -> tuple[int, int]:
+    """A first guess of the pairs and wide triangles, for a trace nothing was counted for."""
+    pairs = 1 << max(12, int(8 * num_faces - 1).bit_length())
+    return pairs, 1 << max(6, int(num_faces // 8).bit_length())
+
+
+def _capacities(scene, num_faces: int) -> tuple[int, int, int]:
+    shadows = scene.shadows
+    if shadows.pairs:
+        return shadows.pairs, shadows.wide, shadows.slots
+    return default_capacities(num_faces) + (DEFAULT_SLOTS,)
 
 
 def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."]):
     """Per light, the visibility of `points` (world space, shape (..., 1)), and what the
-    shadow binning needed: (pairs, slots). Soft visibility in soft mode (differentiable),
-    hard elsewhere (0 or 1, no gradient)."""
+    shadow binning needed: (pairs, wide, slots). Soft visibility in soft mode
+    (differentiable), hard elsewhere (0 or 1, no gradient)."""
     shadows = scene.shadows
     shape = points.shape[:-1]
     flat, ok = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
-    capacity = shadows.pairs or default_capacity(geometry.faces.shape[0])
-    slots = shadows.slots or DEFAULT_SLOTS
-    out, pairs, used = [], jnp.int32(0), jnp.int32(0)
+    pairs_cap, wide_cap, slots = _capacities(scene, geometry.faces.shape[0])
+    caps = (pairs_cap, wide_cap)
+    out, needs = [], (jnp.int32(0), jnp.int32(0), jnp.int32(0))
     for light in scene.lights:
         if scene.raster.mode == "soft":
-            vis, need, use = soft_visibility(flat, ok, light.position, geometry.vertices,
-                                             geometry.faces, shadows.bias, shadows.width,
-                                             capacity, slots)
-            used = jnp.maximum(used, use)
+            vis, need = soft_visibility(flat, ok, light.position, geometry.vertices,
+                                        geometry.faces, shadows.bias, shadows.width, caps,
+                                        max(1, slots))
         else:
             hit, need = hard_occluded(flat, ok, light.position, geometry.vertices,
-                                      geometry.faces, shadows.bias, capacity)
+                                      geometry.faces, shadows.bias, caps)
             vis = jnp.where(hit, 0.0, 1.0).astype(points.dtype)
-        pairs = jnp.maximum(pairs, need)
+            need = need + (jnp.int32(0),)
+        needs = tuple(jnp.maximum(a, b) for a, b in zip(needs, need))
         out.append(vis.reshape(shape + (1,)))
-    return out, (pairs, used)
+    return out, needs
 
 
 def overflowed(needs, scene, num_faces: int) -> Array:
-    pairs, used = needs
-    capacity = scene.shadows.pairs or default_capacity(num_faces)
-    return (pairs > capacity) | (used > (scene.shadows.slots or DEFAULT_SLOTS))
+    pairs, wide, slots = _capacities(scene, num_faces)
+    return (needs[0] > pairs) | (needs[1] > wide) | (needs[2] > max(1, slots))
 
 
 OVERFLOW_MESSAGE = ("diffphong: shadow binning capacity exceeded; render the scene once "
@@ -450,23 +553,25 @@ def with_capacities(scene, caps):
     import dataclasses
 
     return dataclasses.replace(scene, shadows=dataclasses.replace(
-        scene.shadows, pairs=caps.shadow_pairs, slots=caps.shadow_slots))
+        scene.shadows, pairs=caps.shadow_pairs, wide=caps.shadow_wide, slots=caps.shadow_slots))
 
 
 def first_capacities(scene, caps):
-    """`caps` with the shadow capacities of a scene: the pairs counted on the host for a
-    concrete scene (with the headroom of the rasterizer's), a guess for a traced one."""
+    """`caps` with the shadow capacities of a scene: the pairs and wide triangles counted on
+    the host for a concrete scene (with the headroom of the rasterizer's), a guess for a
+    traced one."""
     from .raster import _pow2
 
-    geometry_faces = sum(o.mesh.num_faces for o in scene.objects)
+    num_faces = sum(o.mesh.num_faces for o in scene.objects)
     slots = DEFAULT_SLOTS if scene.raster.mode == "soft" else 1
-    leaves = jax.tree_util.tree_leaves(scene)
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return caps._replace(shadow_pairs=default_capacity(geometry_faces), shadow_slots=slots)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(scene)):
+        pairs, wide = default_capacities(num_faces)
+        return caps._replace(shadow_pairs=pairs, shadow_wide=wide, shadow_slots=slots)
     vertices, faces, offset = [], [], 0
     for obj in scene.objects:
         vertices.append(np.asarray(obj.mesh.vertices, np.float64))
         faces.append(np.asarray(obj.mesh.faces.array) + offset)
         offset += vertices[-1].shape[0]
-    need = host_pairs_needed(scene, np.concatenate(vertices), np.concatenate(faces))
-    return caps._replace(shadow_pairs=_pow2(int(need * 1.25) + 1), shadow_slots=slots)
+    pairs, wide = host_needs(scene, np.concatenate(vertices), np.concatenate(faces))
+    return caps._replace(shadow_pairs=_pow2(int(pairs * 1.25) + 1),
+                         shadow_wide=_pow2(int(wide * 1.25) + 1), shadow_slots=slots)
