@@ -104,9 +104,9 @@ def face_boxes(dirs, margin, xp=jnp):
     (radians), and whether it is on that face at all. NumPy (host counts) or JAX."""
     k = 1.0 + SLACK + 4.0 * margin
     pad = SLACK + 4.0 * margin
-    frame = dirs[:, :, _FRAME_AXES]  # (F, 3, 6, 3)
-    frame = xp.moveaxis(frame, 2, 0) * _FRAME_SIGNS[:, None, None, :]  # (6, F, 3, 3)
-    x, y, z = frame[..., 0], frame[..., 1], frame[..., 2]  # (6, F, 3) per corner
+    x, y, z = (xp.stack([sign[i] * dirs[:, :, axes[i]] for axes, sign in
+                         zip(_FRAME_AXES.tolist(), _FRAME_SIGNS.tolist())])
+               for i in range(3))  # (6, F, 3): each face's frame, per corner
     # the clipped polygon's possible corners: the triangle's corners, its edges' crossings
     # of the frustum's planes a x + b y - k z = 0, and the frustum's corner rays
     xn, yn, zn = (xp.roll(w, -1, axis=-1) for w in (x, y, z))  # each edge's other end

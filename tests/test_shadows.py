@@ -1,0 +1,164 @@
+"""Shadows (SCENE_FORMAT.md, "Shadows"; diffphong/shadows.py).
+
+- hard shadows against the page's shadow rays in tests/reference.py (brute force, float64:
+  every triangle of every object, either side, the bias rule; it shares no code with
+  diffphong), in every shading mode, with the core renderer's criterion (at most 1% of pixels
+  off by more than 1e-3, median under 1e-5); the reference's shadows change the image, so a
+  renderer that ignored them could not pass;
+- hand-derived: a point under a single triangle is ambient only, whichever way the triangle
+  faces; an occluder nearer to the receiver than the bias does not shade it;
+- zero-area triangles (the padding of other meshes) never occlude and give finite gradients;
+- overflow of a shadow capacity is grown by render and an error under an outer trace;
+- static switch: without shadows (absent, null, false) the same pytree, jaxpr and image as
+  before; the bias and the width are leaves (no recompile);
+- loading, saving and bad values (naming file and field);
+- soft shadows against the reference's formula (docs/SCENE_FORMAT.md), tending to the hard
+  ones as the width goes to 0, and float64 finite-difference gradients (diffphong.gradcheck)
+  of the light position and of occluder and receiver vertices.
+"""
+
+import dataclasses
+import importlib
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong
+from diffphong.caches import TRACE_COUNTS
+from diffphong.raster import Capacities
+from reference import render_hard, render_soft
+from scenes import (assert_matches_reference, grid_plane, icosphere, material,
+                    orthographic_camera, perspective_camera, rotation, scene_dict, torus,
+                    transformed, write_scene)
+
+render_module = importlib.import_module("diffphong.render")
+
+LIGHT = [{"position": [1.2, 2.2, 1.0], "intensity": 6.0}]
+TWO_LIGHTS = [{"position": [1.2, 2.2, 1.0], "intensity": [4.0, 2.4, 1.2]},
+              {"position": [-2.0, 1.5, 0.5], "intensity": [0.8, 2.0, 4.8]}]
+CAMERA = perspective_camera(eye=(0.0, 1.4, 3.2), target=(0.0, -0.2, 0.0))
+SOFT = {"mode": "soft", "sigma": 1e-4, "gamma": 1e-3, "faces_per_pixel": 4}
+
+
+def _floor(y=-0.7, size=4.0, cells=2):
+    return transformed(grid_plane(size, cells), rotation([1, 0, 0], -90), (0.0, y, 0.0))
+
+
+def _ball(width=40, height=32, **changes):
+    """A ball above the ground, lit from above: its shadow falls on the ground, and its lower
+    half is in its own shadow."""
+    changes = {"camera": CAMERA, "lights": LIGHT, "shadows": {}, **changes}
+    scene = scene_dict([("ball.obj", material()),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       width=width, height=height, **changes)
+    return scene, {"ball.obj": icosphere(2, 0.55), "floor.obj": _floor()}
+
+
+def _two_objects(**changes):
+    """A torus through a ball above the ground, two lights, culling off: shadows of one
+    object on the other, through the torus's hole, and of both on the ground."""
+    changes = {"camera": CAMERA, "lights": TWO_LIGHTS, "shadows": {}, **changes}
+    scene = scene_dict([("ball.obj", material()),
+                        ("torus.obj", material(ambient=[0.05, 0.1, 0.05], diffuse=[0.2, 0.6, 0.3],
+                                               specular=0.6, shininess=40.0)),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       width=40, height=32, **changes)
+    meshes = {"ball.obj": icosphere(2, 0.45),
+              "torus.obj": transformed(torus(0.7, 0.2, 16, 8), rotation([1, 0, 0], 70),
+                                       (0.15, 0.1, 0.1)),
+              "floor.obj": _floor()}
+    return scene, meshes
+
+
+HARD_CASES = {
+    "ball-phong": lambda: _ball(),
+    "ball-gouraud": lambda: _ball(shading="gouraud"),
+    "ball-flat": lambda: _ball(shading="flat"),
+    "ball-orthographic": lambda: _ball(camera=orthographic_camera(
+        eye=(0.0, 1.4, 3.2), target=(0.0, -0.2, 0.0), ortho_height=3.0)),
+    "ball-bias-0.02": lambda: _ball(shadows={"bias": 0.02}),
+    "two-objects-nocull-two-lights": lambda: _two_objects(cull_backfaces=False),
+    "two-objects-gouraud": lambda: _two_objects(shading="gouraud"),
+    "two-objects-flat": lambda: _two_objects(shading="flat", lights=LIGHT),
+    # the light below the floor: the floor's back shades everything above it
+    "light-below-floor": lambda: _ball(lights=[{"position": [0.5, -1.5, 0.5], "intensity": 6.0}],
+                                       cull_backfaces=False),
+}
+
+
+@pytest.mark.parametrize("case", list(HARD_CASES))
+def test_hard_shadows_match_reference(tmp_path, case):
+    scene, meshes = HARD_CASES[case]()
+    path = write_scene(tmp_path, scene, meshes)
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    reference = render_hard(scene, tmp_path)
+    unshadowed = render_hard(dict(scene, shadows=None), tmp_path)
+    assert (np.abs(reference - unshadowed).max(-1) > 1e-2).mean() > 0.02  # shadows show
+    assert_matches_reference(image, reference, tolerance=1e-3, max_fraction=0.01,
+                             median_max=1e-5)
+
+
+def test_hard_shadows_match_reference_in_float64(tmp_path, x64):
+    scene, meshes = _two_objects(cull_backfaces=False)
+    path = write_scene(tmp_path, scene, meshes)
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    assert image.dtype == np.float64
+    assert_matches_reference(image, render_hard(scene, tmp_path), tolerance=1e-9,
+                             max_fraction=0.01, median_max=1e-12)
+
+
+# ----------------------------------------------------------------------------- hand-derived
+
+
+def _roof(tmp_path, flip=False, height=0.5, bias=None):
+    """An orthographic camera looking straight down on a floor (y = 0, 21 x 21 pixels over
+    [-1, 1]^2, image x along world x, image up along world -z), a light straight above at
+    height 2, and a small triangle (the roof) at `height` between them, facing down (culled:
+    the camera sees the floor under it) or up (`flip`). No attenuation."""
+    roof = np.array([[-0.3, height, -0.3], [0.3, height, -0.3], [0.0, height, 0.4]])
+    faces = np.array([[0, 2, 1]]) if flip else np.array([[0, 1, 2]])  # normal up / down
+    camera = orthographic_camera(eye=(0.0, 3.0, 0.0), target=(0.0, 0.0, 0.0),
+                                 up=(0.0, 0.0, -1.0), ortho_height=2.0)
+    scene = scene_dict([("floor.obj", {"ambient": 0.25, "diffuse": 0.5, "specular": 0.0,
+                                       "shininess": 1.0}),
+                        ("roof.obj", {"ambient": 0.0, "diffuse": 0.0, "specular": 0.0,
+                                      "shininess": 1.0})],
+                       width=21, height=21, camera=camera, ambient_light=1.0,
+                       lights=[{"position": [0.0, 2.0, 0.0], "intensity": 1.0}],
+                       attenuation_k=None, shadows={} if bias is None else {"bias": bias})
+    meshes = {"floor.obj": _floor(0.0, 2.0, 1), "roof.obj": (roof, faces)}
+    path = write_scene(tmp_path, scene, meshes)
+    return np.asarray(diffphong.render(diffphong.load_scene(path)))[..., 0]
+
+
+def _lit(x, z):
+    """The floor's colour at (x, 0, z) lit by the light at (0, 2, 0): ambient 0.25 plus
+    diffuse 0.5 N.L with N.L = 2 / |(x, 2, z)|."""
+    return 0.25 + 0.5 * 2.0 / np.sqrt(x * x + 4.0 + z * z)
+
+
+def test_hand_derived_shadow_either_side_and_bias(tmp_path):
+    """The roof's shadow on the floor is the roof scaled by 2 / (2 - 0.5) = 4/3 about the
+    light's foot: its near edge at z = -0.4. Pixel (row 6, column 10) is the floor point
+    (0, 0, -0.381): in shadow, outside the roof's own outline (z >= -0.3), so ambient only
+    whichever way the roof faces; (row 10, column 2), the point (-0.762, 0, 0), is lit. A
+    roof 0.01 above the floor shades the point under it with the default bias (2.8e-4), and
+    not with a bias of 0.02."""
+    x = lambda j: 2 * (j + 0.5) / 21 - 1
+    down = _roof(tmp_path / "down")
+    np.testing.assert_allclose(down[6, 10], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(down[10, 10], 0.25, rtol=1e-6)  # under the roof
+    np.testing.assert_allclose(down[10, 2], _lit(x(2), 0.0), rtol=1e-5)
+    up = _roof(tmp_path / "up", flip=True)
+    np.testing.assert_allclose(up[6, 10], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(up[10, 10], 0.0, atol=1e-7)  # the roof itself, black
+    outside = up != 0.0
+    assert outside.mean() > 0.8
+    np.testing.assert_array_equal(up[outside], down[outside])
+    np.testing.assert_allclose(_roof(tmp_path / "low", height=0.01)[10, 10], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(_roof(tmp_path / "biased", height=0.01, bias=0.02)[10, 10],
+                               _lit(0.0, 0.0), rtol=1e-5)
