@@ -162,3 +162,129 @@ def test_hand_derived_shadow_either_side_and_bias(tmp_path):
     np.testing.assert_allclose(_roof(tmp_path / "low", height=0.01)[10, 10], 0.25, rtol=1e-6)
     np.testing.assert_allclose(_roof(tmp_path / "biased", height=0.01, bias=0.02)[10, 10],
                                _lit(0.0, 0.0), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- padding, overflow
+
+
+def _padded(mesh, count=8):
+    """The mesh with `count` zero-area faces (0, 0, 0) appended, as padding makes them."""
+    vertices, faces = mesh
+    return vertices, np.concatenate([faces, np.zeros((count, 3), np.int64)])
+
+
+def test_zero_area_faces_never_occlude(tmp_path):
+    """Degenerate faces whose corners are one vertex (other meshes' padding) change neither
+    the hard nor the soft image, and the soft gradient stays finite."""
+    for raster in ({"mode": "hard"}, SOFT):
+        scene, meshes = _ball(raster=raster)
+        plain = diffphong.load_scene(write_scene(tmp_path / "plain", scene, meshes))
+        meshes = {name: _padded(mesh) for name, mesh in meshes.items()}
+        with pytest.warns(UserWarning, match="degenerate"):
+            padded = diffphong.load_scene(write_scene(tmp_path / "padded", scene, meshes))
+        np.testing.assert_array_equal(np.asarray(diffphong.render(padded)),
+                                      np.asarray(diffphong.render(plain)))
+    grads = jax.grad(lambda s: jnp.sum(diffphong.render(s) ** 2))(padded)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
+
+
+def test_shadow_overflow_is_grown_or_raised(tmp_path):
+    """Capacities far too small for the shadow binning: render grows them (the same image as
+    with counted capacities); under an outer jit, where they cannot grow, it stops with an
+    error instead of dropping triangles."""
+    scene, meshes = _ball()
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    image = np.asarray(diffphong.render(loaded))
+    caps = render_module.counted_capacities(render_module.canonicalize(loaded))
+    tiny = caps._replace(shadow_pairs=16, shadow_wide=1, shadow_slots=1)
+    np.testing.assert_array_equal(np.asarray(diffphong.render(loaded, capacities=tiny)), image)
+    traced = eqx.filter_jit(lambda s: diffphong.render(s, capacities=tiny))
+    with pytest.raises(Exception, match="capacity exceeded"):
+        jax.block_until_ready(traced(loaded))
+
+
+# ----------------------------------------------------------------------------- static switch
+
+
+def _jaxpr(scene) -> str:
+    scene = render_module.canonicalize(scene)
+    caps = render_module.counted_capacities(scene)
+    return str(jax.make_jaxpr(lambda s: render_module.render_with_capacities(s, caps)[0])(scene))
+
+
+def test_without_shadows_the_program_is_unchanged(tmp_path):
+    """No "shadows" key, null and false: one pytree structure, one jaxpr, one image; shadows
+    on change the program; the bias and the width are leaves (no recompile)."""
+    scene, meshes = _ball()
+    loads = [diffphong.load_scene(write_scene(tmp_path / str(i), dict(scene, shadows=value),
+                                              meshes))
+             for i, value in enumerate((None, False))]
+    del scene["shadows"]
+    absent = diffphong.load_scene(write_scene(tmp_path / "absent", scene, meshes))
+    assert absent.shadows is None
+    for other in loads:
+        assert jax.tree_util.tree_structure(other) == jax.tree_util.tree_structure(absent)
+        assert _jaxpr(other) == _jaxpr(absent)
+        np.testing.assert_array_equal(np.asarray(diffphong.render(other)),
+                                      np.asarray(diffphong.render(absent)))
+    shadowed = diffphong.load_scene(write_scene(tmp_path / "on", dict(scene, shadows=True),
+                                                meshes))
+    assert _jaxpr(shadowed) != _jaxpr(absent)
+    base = np.asarray(diffphong.render(shadowed))
+    before = TRACE_COUNTS["render"]
+    moved = eqx.tree_at(lambda s: s.shadows.bias, shadowed, jnp.asarray(0.3))
+    widened = eqx.tree_at(lambda s: s.shadows.width, shadowed, jnp.asarray(5e-4))
+    assert np.abs(np.asarray(diffphong.render(moved)) - base).max() > 1e-2
+    np.testing.assert_array_equal(np.asarray(diffphong.render(widened)), base)  # hard mode
+    assert TRACE_COUNTS["render"] == before
+
+
+# ----------------------------------------------------------------------------- file format
+
+
+def test_shadows_load_and_round_trip(tmp_path):
+    scene, meshes = _ball(shadows=True)
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    corners = np.concatenate([meshes["ball.obj"][0], meshes["floor.obj"][0]])
+    diagonal = np.linalg.norm(corners.max(0) - corners.min(0))
+    np.testing.assert_allclose(float(loaded.shadows.bias), 1e-4 * diagonal, rtol=1e-6)
+    assert float(loaded.shadows.width) == pytest.approx(1e-4)
+    out = tmp_path / "saved.json"
+    diffphong.save_scene(eqx.tree_at(lambda s: s.shadows.width, loaded, jnp.asarray(5e-4)), out)
+    data = json.loads(out.read_text())
+    assert data["shadows"]["width"] == pytest.approx(5e-4)
+    assert data["shadows"]["bias"] == pytest.approx(1e-4 * diagonal, rel=1e-6)
+    again = diffphong.load_scene(out)
+    assert float(again.shadows.width) == pytest.approx(5e-4)
+    assert jax.tree_util.tree_structure(again) == jax.tree_util.tree_structure(loaded)
+    diffphong.save_scene(diffphong.load_scene(write_scene(tmp_path / "off", dict(
+        scene, shadows=None), meshes)), tmp_path / "off.json")
+    assert "shadows" not in json.loads((tmp_path / "off.json").read_text())
+
+
+BAD = {
+    "number": (3, ["shadows", "expected true, false, null or an object"]),
+    "string": ("yes", ["shadows", "expected true"]),
+    "negative-bias": ({"bias": -0.1}, ["shadows.bias", "-0.1", ">= 0"]),
+    "bias-not-number": ({"bias": "small"}, ["shadows.bias", "expected a number"]),
+    "zero-width": ({"width": 0}, ["shadows.width", "(0, 0.001]"]),
+    "wide-width": ({"width": 0.5}, ["shadows.width", "0.5"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_shadows_name_file_and_field(tmp_path, case):
+    value, words = BAD[case]
+    scene, meshes = _ball(shadows=value)
+    with pytest.raises(diffphong.DiffphongError) as info:
+        diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    message = str(info.value)
+    assert str(tmp_path / "scene.json") in message
+    for word in words:
+        assert word in message, message
+
+
+def test_unknown_shadow_key_warns(tmp_path):
+    scene, meshes = _ball(shadows={"softness": 1})
+    with pytest.warns(UserWarning, match="shadows.softness"):
+        diffphong.load_scene(write_scene(tmp_path, scene, meshes))
