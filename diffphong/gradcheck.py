@@ -119,8 +119,8 @@ class GradcheckReport:
 
 def scene_parameters(scene: Scene, *, all_leaves: bool = False) -> list[Parameter]:
     """The floating-point leaves of `scene` by name. Unless `all_leaves`, leaves the image
-    cannot depend on are left out (fov in orthographic, ortho_height in perspective, sigma and
-    gamma in hard mode)."""
+    cannot depend on are left out (fov in orthographic, ortho_height in perspective, sigma,
+    gamma and the shadows' width in hard mode, the shadows' bias)."""
     persp = scene.camera.projection == "perspective"
     soft = scene.raster.mode == "soft"
     out = [Parameter("background", lambda s: s.background),
@@ -137,6 +137,12 @@ def scene_parameters(scene: Scene, *, all_leaves: bool = False) -> list[Paramete
     if all_leaves or soft:
         out += [Parameter("raster.sigma", lambda s: s.raster.sigma),
                 Parameter("raster.gamma", lambda s: s.raster.gamma)]
+    if scene.shadows is not None:  # the bias moves the image in jumps only (where a shadow
+        # ray's window starts or ends at a triangle): no derivative to check
+        if all_leaves:
+            out.append(Parameter("shadows.bias", lambda s: s.shadows.bias))
+        if all_leaves or soft:
+            out.append(Parameter("shadows.width", lambda s: s.shadows.width))
     for i in range(len(scene.lights)):
         for name in ("position", "intensity"):
             out.append(Parameter(f"lights[{i}].{name}", lambda s, i=i, n=name: getattr(s.lights[i], n)))

@@ -20,6 +20,7 @@ Frames: "world" is the scene's frame; "view" has x along r, y along u, looking a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -534,8 +535,11 @@ def _sigmoid(x):
 
 
 def render_soft(scene_dict: dict, base_dir, chunk: int = 256, return_ties: bool = False,
-                tie_tolerance: float = 1e-5):
+                tie_tolerance: float = 1e-5, hard_shadows: bool = False):
     """SoftRas aggregation over every drawn (clipped) triangle piece: (H, W, 3) float64.
+
+    ``hard_shadows``: the page's hard shadow rays instead of the soft visibility (the limit
+    of soft shadows as their width goes to 0).
 
     With ``return_ties`` also a mask (H, W) of the pixels where the K-nearest selection is
     ambiguous: more than K candidates and the K-th and (K+1)-th depths equal to a relative
@@ -543,6 +547,8 @@ def render_soft(scene_dict: dict, base_dir, chunk: int = 256, return_ties: bool 
     so that any order of the tied pieces is as right as this one.
     """
     scene = parse_scene(scene_dict, base_dir)
+    if hard_shadows:  # the hard shadow rays in a soft render (the limit of soft shadows)
+        scene = dataclasses.replace(scene, soft=False)
     camera = scene.camera
     views, piece_barys, piece_faces = soft_pieces(scene)
     screen = camera.view_to_screen(views)  # (P, 3, 2)

@@ -288,3 +288,77 @@ def test_unknown_shadow_key_warns(tmp_path):
     scene, meshes = _ball(shadows={"softness": 1})
     with pytest.warns(UserWarning, match="shadows.softness"):
         diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+
+
+# ----------------------------------------------------------------------------- soft shadows
+
+
+def _soft_ball(width):
+    return _ball(raster=SOFT, shadows={"width": width})
+
+
+@pytest.mark.parametrize("width", [1e-3, pytest.param(1e-4, marks=pytest.mark.slow)])
+def test_soft_shadows_match_reference(tmp_path, width):
+    """Soft visibility against the reference's formula (docs/SCENE_FORMAT.md), with the soft
+    renderer's criterion (test_soft_vs_reference.py)."""
+    scene, meshes = _soft_ball(width)
+    image = np.asarray(diffphong.render(diffphong.load_scene(write_scene(tmp_path, scene,
+                                                                         meshes))))
+    reference, ties = render_soft(scene, tmp_path, return_ties=True)
+    hard, _ = render_soft(scene, tmp_path, return_ties=True, hard_shadows=True)
+    assert (np.abs(reference - hard).max(-1) > 1e-3).mean() > 0.01  # the penumbra shows
+    assert ties.mean() < 0.1
+    assert_matches_reference(image[~ties], reference[~ties], tolerance=1e-4, max_fraction=0.0,
+                             median_max=1e-6)
+
+
+def test_soft_shadows_tend_to_hard(tmp_path):
+    """As the width goes to 0 the soft image goes to the soft render with the page's hard
+    shadow rays: fewer pixels differ at each step, and at 1e-8 almost none (a pixel whose
+    point lies within about sqrt(1e-8) rad of a shadow's edge as seen from the light may
+    still differ)."""
+    scene, meshes = _soft_ball(1e-3)
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    hard, _ = render_soft(scene, tmp_path, return_ties=True, hard_shadows=True)
+    fractions = []
+    for width in (1e-3, 1e-5, 1e-8):
+        image = np.asarray(diffphong.render(eqx.tree_at(lambda s: s.shadows.width, loaded,
+                                                        jnp.asarray(width))))
+        fractions.append((np.abs(image - hard).max(-1) > 1e-3).mean())
+    assert fractions[0] > fractions[1] > fractions[2], fractions
+    assert fractions[0] > 0.02 and fractions[2] < 0.005, fractions
+
+
+def _gradient_scene(tmp_path):
+    """A coarse ball above a floor, small: the shadow's edge crosses many of its pixels."""
+    scene = scene_dict([("ball.obj", material()),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       width=20, height=16, camera=CAMERA, lights=LIGHT,
+                       raster={"mode": "soft", "sigma": 1e-3, "gamma": 1e-2,
+                               "faces_per_pixel": 4},
+                       shadows={"width": 1e-3})
+    meshes = {"ball.obj": icosphere(1, 0.55), "floor.obj": _floor(cells=1)}
+    return diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+
+
+@pytest.mark.slow  # a soft float64 gradient through the shadow loop: ~80 s cold
+def test_soft_shadow_gradients(tmp_path, x64):
+    """Float64 central finite differences (diffphong.gradcheck) of the light position, the
+    occluder's (ball's) and the receiver's (floor's) vertices and the width, through the
+    soft shadow; and the shadow carries them: the light's gradient differs from that of the
+    same scene without shadows. The width is checked with a step of 1e-9 (the default's
+    1e-6 is a thousandth of the width, and moves the 1e-4 coverage cutoff across a few
+    occluders: jumps of 1e-4 that a central difference reads as a 2e-3 relative error)."""
+    scene = _gradient_scene(tmp_path)
+    names = ["lights[0].position", "objects[0].mesh.vertices", "objects[1].mesh.vertices"]
+    report = diffphong.gradcheck(scene, params=names)
+    assert report.ok, report.table()
+    assert {r.parameter for r in report.rows} == set(names)
+    width = diffphong.gradcheck(scene, params=["shadows.width"], eps=1e-9)
+    assert width.ok, width.table()
+    assert abs(width.rows[0].reverse) > 1e-2
+    plain = diffphong.gradcheck(dataclasses.replace(scene, shadows=None),
+                                params=["lights[0].position"], mode="reverse")
+    with_shadow = [r.reverse for r in report.rows if r.parameter == "lights[0].position"]
+    without = [r.reverse for r in plain.rows]
+    assert max(abs(a - b) for a, b in zip(with_shadow, without)) > 1e-3 * max(map(abs, without))
