@@ -6,7 +6,7 @@ Importing it loads neither of them, and changes nothing process-wide.
 
 - Scenes: `load_scene`, `save_scene`, `scene_from_dict`, `scene_to_dict`, the pytrees
   `Scene`, `Camera`, `Light`, `Material`, `Mesh`, `SceneObject`, `Raster`,
-  `Attenuation`.
+  `Attenuation`, `Shadows`.
 - Rendering: `render`; its halves `rasterize` (-> `Fragments`) and `shade_fragments`.
 - Stages as traceable functions, for programs of one's own (the fitter's): `scene_geometry`
   (-> `Geometry`, world frame), `rasterize_geometry` (-> `Fragments`, `RasterStats`),
@@ -32,7 +32,7 @@ from .render import (canonicalize, capacity_key, grow_until_fits, rasterize, ras
                      render, render_with_capacities, reserve_capacities, shade_and_blend,
                      shade_fragments)
 from .scene import (FREE_NAMES, Attenuation, Camera, Light, Material, Mesh, Raster, Scene,
-                    SceneObject, StaticArray, load_scene, save_scene, scene_from_dict,
+                    SceneObject, Shadows, StaticArray, load_scene, save_scene, scene_from_dict,
                     scene_to_dict)
 from .shading import Geometry, phong, scene_geometry
 
@@ -44,6 +44,7 @@ __all__ = [
     "keep_freed_memory", "load_scene", "phong", "rasterize", "rasterize_geometry",
     "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize",
     "save_scene", "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
+    "Shadows",
     "shade_fragments", "view_direction", "write_image",
 ]
 __version__ = "0.1.0"
