@@ -245,3 +245,110 @@ def test_cases_are_what_they_claim(results):
     # hold float32-rounded positions, ~1e-3 off at 1e4, so a few edge pixels may differ)
     shift = np.abs(r64["translated-1e4"][0] - base).max(-1)
     assert np.mean(shift > 1e-2) <= 0.02 and np.median(shift) < 1e-3
+
+
+# ----------------------------------------------------------------------------- shadows
+
+
+SHADOW_CAPS = Capacities(pairs=8192, per_tile=512, shadow_pairs=1 << 18, shadow_wide=256,
+                         shadow_slots=32)
+
+
+def write_shadow_scene(folder):
+    """A coarse sphere (80 faces: its terminator shadows itself) standing on a floor that
+    touches its lowest vertex, zero-area faces beside it, shadows on."""
+    sphere = icosphere(1, 0.6)
+    bottom = float(sphere[0][:, 1].min())
+    floor = np.array([[-2.0, bottom, -2.0], [2.0, bottom, -2.0], [2.0, bottom, 2.0],
+                      [-2.0, bottom, 2.0]]), np.array([[0, 2, 1], [0, 3, 2]])
+    camera = {"eye": [0.0, 1.2, 3.2], "target": [0.0, -0.2, 0.0], "fov_y_deg": 40.0,
+              "near": 0.1, "far": FAR}
+    scene = scene_dict([("sphere.obj", material()), ("floor.obj", material(diffuse=0.5)),
+                        ("junk.obj", material(diffuse=0.6))],
+                       width=24, height=20, camera=camera,
+                       lights=[{"position": [1.2, 2.2, 1.0], "intensity": 4.0}],
+                       raster={"mode": "soft", "sigma": 1e-4, "gamma": 1e-3,
+                               "faces_per_pixel": 4},
+                       shadows={"width": 1e-4})
+    junk = np.concatenate([_junk_mesh()[0][:5], [[0.0, 0.0, 0.0]]]), \
+        np.array([[0, 1, 1], [2, 3, 4], [5, 5, 5]])
+    return write_scene(folder, scene, {"sphere.obj": sphere, "floor.obj": floor,
+                                       "junk.obj": junk}), bottom
+
+
+#: the light inside the floor: the floor is edge-on from it, and whether a ray from a point
+#: just above the floor meets the floor is decided by rounding (measured, hard mode: 1.0% of
+#: pixels differ between float32 and float64 by more than 1e-4, at most by 2.0e-2); 1e-3 above
+#: the floor (grazing) they agree (at most 5.8e-5)
+EDGE_ON = ("light-on-floor",)
+
+
+def _light_at(position, k=None):
+    def change(s):
+        s = _set(s, lambda q: q.lights[0].position, position)
+        return s if k is None else _set(s, lambda q: q.attenuation_k, k)
+    return change
+
+
+def _shadow_cases(scene, bottom):
+    vertex = np.asarray(scene.objects[0].mesh.vertices[0], np.float64)
+    return {
+        "base": lambda s: s,
+        "light-on-sphere-vertex-k0": _light_at(vertex, 0.0),
+        "light-inside-sphere": _light_at([0.0, 0.0, 0.0]),
+        "light-on-floor": _light_at([1.0, bottom, 0.7], 0.0),
+        "grazing-floor": _light_at([3.0, bottom + 1e-3, 0.5]),
+        "unlit": lambda s: _set(s, lambda q: q.lights[0].intensity, [0.0, 0.0, 0.0]),
+    }
+
+
+def _shadow_run(path, bottom, mode, x64):
+    import dataclasses
+
+    previous = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", x64)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the degenerate faces are reported, and kept
+            scene = diffphong.load_scene(path)
+        scene = dataclasses.replace(scene, raster=dataclasses.replace(scene.raster, mode=mode))
+        dtype = jnp.float64 if x64 else jnp.float32
+        weights = jnp.asarray(np.random.default_rng(2).uniform(size=(20, 24, 3)) / 1440, dtype)
+        loss = lambda s, w: (jnp.sum(w * diffphong.render(s, capacities=SHADOW_CAPS)),)
+        grad = eqx.filter_jit(jax.value_and_grad(lambda s, w: loss(s, w)[0]))
+        image = eqx.filter_jit(lambda s: diffphong.render(s, capacities=SHADOW_CAPS))
+        out = {}
+        for name, change in _shadow_cases(scene, bottom).items():
+            case = change(scene)
+            _, g = grad(case, weights)
+            out[name] = (np.asarray(image(case), np.float64),
+                         [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(g)])
+        return out
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.mark.parametrize("mode", ["hard", pytest.param("soft", marks=pytest.mark.slow)])
+def test_shadow_hard_cases_finite(tmp_path, mode):
+    """Shadows on hard cases: a light on a surface (a sphere vertex, with k = 0, and inside the
+    floor), inside the closed sphere, grazing the floor; the floor touching the sphere; the
+    coarse sphere's own terminator; zero-area faces. Images and gradients (every leaf) finite
+    in float32 and float64, and the two precisions agree on the image (as above: at most 2% of
+    pixels by more than 1e-4, none by more than 5e-3) except where the light lies in the
+    floor's plane (`EDGE_ON`). A light inside the closed sphere reaches
+    nothing outside it: the image is that of the unlit scene."""
+    path, bottom = write_shadow_scene(tmp_path)
+    runs = {x64: _shadow_run(path, bottom, mode, x64) for x64 in (False, True)}
+    for x64, res in runs.items():
+        for name, (image, leaves) in res.items():
+            assert np.all(np.isfinite(image)), (mode, x64, name, "image")
+            for i, g in enumerate(leaves):
+                assert np.all(np.isfinite(g)), (mode, x64, name, f"gradient leaf {i}")
+    for name in runs[True]:
+        diff = np.abs(runs[False][name][0] - runs[True][name][0]).max(-1)
+        if name in EDGE_ON:
+            continue
+        assert np.mean(diff > 1e-4) <= 0.02 and diff.max() <= 5e-3, (mode, name, diff.max())
+    res = runs[True]
+    np.testing.assert_allclose(res["light-inside-sphere"][0], res["unlit"][0], atol=1e-12)
+    assert np.abs(res["base"][0] - res["unlit"][0]).max() > 0.05  # the base scene is lit
