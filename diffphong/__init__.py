@@ -12,7 +12,8 @@ Importing it loads neither of them, and changes nothing process-wide.
   (-> `Geometry`, world frame), `rasterize_geometry` (-> `Fragments`, `RasterStats`),
   `shade_and_blend`, `render_with_capacities`, `phong` (the model at given points), `view_direction`,
   `safe_normalize`; their binning capacities: `Capacities`, `counted_capacities`,
-  `reserve_capacities`, `grow_until_fits`, `capacity_key`, `canonicalize`.
+  `reserve_capacities`, `grow_until_fits`, `capacity_key`, `canonicalize`; shadows at given
+  points, `shadow_visibility`, and their capacities, `reserve_shadow_capacities`.
 - Images: `read_image`, `write_image` (OpenImageIO). Errors: `DiffphongError`.
 - Tools: `gradcheck`; state: `caches`, `clear_caches`, `enable_compile_cache`,
   `keep_freed_memory`.
@@ -29,8 +30,9 @@ from .memory import keep_freed_memory
 from .numerics import safe_normalize
 from .raster import Capacities, Fragments, RasterStats
 from .render import (canonicalize, capacity_key, grow_until_fits, rasterize, rasterize_geometry,
-                     render, render_with_capacities, reserve_capacities, shade_and_blend,
-                     shade_fragments)
+                     render, render_with_capacities, reserve_capacities,
+                     reserve_shadow_capacities, shade_and_blend, shade_fragments,
+                     shadow_visibility)
 from .scene import (FREE_NAMES, Attenuation, Camera, Light, Material, Mesh, Raster, Scene,
                     SceneObject, Shadows, StaticArray, load_scene, save_scene, scene_from_dict,
                     scene_to_dict)
@@ -44,7 +46,7 @@ __all__ = [
     "keep_freed_memory", "load_scene", "phong", "rasterize", "rasterize_geometry",
     "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize",
     "save_scene", "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
-    "Shadows",
+    "Shadows", "reserve_shadow_capacities", "shadow_visibility",
     "shade_fragments", "view_direction", "write_image",
 ]
 __version__ = "0.1.0"

@@ -27,8 +27,8 @@ from .scene import Scene
 from .shading import Geometry, scene_geometry, shade, shade_with_needs
 
 __all__ = ["canonicalize", "capacity_key", "grow_until_fits", "rasterize", "rasterize_geometry",
-           "render", "render_with_capacities", "reserve_capacities", "shade_and_blend",
-           "shade_fragments"]
+           "render", "render_with_capacities", "reserve_capacities", "reserve_shadow_capacities",
+           "shade_and_blend", "shade_fragments", "shadow_visibility"]
 
 
 def rasterize_geometry(scene: Scene, geometry: Geometry,
@@ -229,3 +229,30 @@ def shade_fragments(scene: Scene, fragments: Fragments) -> Float[Array, "H W 3"]
     """Shades and blends precomputed fragments: exact when the geometry and camera are those
     the fragments were rasterized with (materials, lights, k, background may differ)."""
     return _shade_jit(canonicalize(scene), fragments)
+
+
+def reserve_shadow_capacities(scene: Scene, factor: float = 2.0) -> Scene:
+    """`scene` with the static capacities of its shadow binning set from a concrete render of
+    it, each multiplied by `factor`: for shading traced with lights or geometry that move (a
+    fit), where capacities cannot grow and an overflow stops with an error. A scene without
+    shadows is returned as it is."""
+    if scene.shadows is None:
+        return scene
+    _, caps = _run_binned(_render_program, shadows.with_capacities(
+        scene, Capacities(1, 1)), None)
+    grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
+    return shadows.with_capacities(scene, caps._replace(
+        shadow_pairs=grown(caps.shadow_pairs), shadow_wide=grown(caps.shadow_wide),
+        shadow_slots=grown(caps.shadow_slots)))
+
+
+def shadow_visibility(scene: Scene, geometry: Geometry, points: Array,
+                      valid: Array | None = None) -> list[Array]:
+    """Per light of `scene` (with shadows), the visibility (..., 1) of world-space `points`
+    among the triangles of `geometry` (`scene_geometry`): 0 or 1 in hard mode (no gradient),
+    the soft visibility in soft mode (SCENE_FORMAT.md). Traceable; an overflow of the shadow
+    capacities (`reserve_shadow_capacities`) stops with an error."""
+    valid = jnp.ones(points.shape[:-1], bool) if valid is None else valid
+    out, needs = shadows.visibilities(scene, geometry, points, valid)
+    flag = shadows.overflowed(needs, scene, geometry.faces.shape[0])
+    return [eqx.error_if(v, flag, shadows.OVERFLOW_MESSAGE) for v in out]

@@ -17,6 +17,7 @@ structure, e.g. many targets) all apply.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import equinox as eqx
@@ -26,8 +27,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from diffphong import (
-    DiffphongError, Fragments, Geometry, phong, rasterize, reserve_capacities, safe_normalize,
-    Scene, scene_geometry, shade_and_blend, view_direction)
+    DiffphongError, Fragments, Geometry, phong, rasterize, reserve_capacities,
+    reserve_shadow_capacities, safe_normalize, Scene, scene_geometry, shade_and_blend,
+    shadow_visibility, view_direction)
 
 from .params import LINEAR_FIELDS, Layout, Unit, accessor, apply
 
@@ -41,6 +43,9 @@ class View(eqx.Module):
         that some face covers; `points`, `normals`, `view_dirs`, `object_index` of their m
         drawn samples, `sample_pixel` (m,) the pixel of each, and `fill` (n, 3) the background's
         share of each pixel (its uncovered samples / s^2 times the background).
+    With shadows, a "pixels" or "samples" view keeps each light's `visibility` (n, 1) of its
+        points where the lights are fixed, and the `geometry` to recompute it where a light
+        moves.
     kind "image": `target`, `sqrt_weight` (H, W, 3), `geometry` and `fragments` (fixed).
     kind "raster": `target`, `sqrt_weight` (H, W, 3); the scene is rasterized every time.
     `background` (scalar) is the sum of squared weighted residuals of the pixels a "pixels"
@@ -58,6 +63,7 @@ class View(eqx.Module):
     fragments: Fragments | None = None
     sample_pixel: Array | None = None
     fill: Array | None = None
+    visibility: tuple[Array, ...] | None = None
     kind: str = eqx.field(static=True, default="pixels")
     samples_per_pixel: int = eqx.field(static=True, default=1)
 
@@ -75,12 +81,24 @@ class Problem(eqx.Module):
         return sum(int(np.prod(v.target.shape)) for v in self.views)
 
 
+def _visibility(scene: Scene, view: View):
+    """The lights' visibility at a "pixels" or "samples" view's points: cached where the
+    lights are fixed, recomputed (hard: no gradient) where one moves; None without shadows."""
+    if scene.shadows is None:
+        return None
+    if view.visibility is not None:
+        return list(view.visibility)
+    return shadow_visibility(scene, view.geometry, view.points)
+
+
 def _view_residual(scene: Scene, view: View) -> Float[Array, " N"]:
     if view.kind == "pixels":
-        colour = phong(scene, view.points, view.normals, view.view_dirs, view.object_index)
+        colour = phong(scene, view.points, view.normals, view.view_dirs, view.object_index,
+                       _visibility(scene, view))
         return jnp.ravel((colour - view.target) * view.sqrt_weight)
     if view.kind == "samples":
-        samples = phong(scene, view.points, view.normals, view.view_dirs, view.object_index)
+        samples = phong(scene, view.points, view.normals, view.view_dirs, view.object_index,
+                        _visibility(scene, view))
         colour = jax.ops.segment_sum(samples, view.sample_pixel, view.target.shape[0],
                                      indices_are_sorted=True) / view.samples_per_pixel
         return jnp.ravel((colour + view.fill - view.target) * view.sqrt_weight)
@@ -266,6 +284,19 @@ def _sample_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
                 samples_per_pixel=n * n)
 
 
+_visibility_jit = eqx.filter_jit(lambda scene, points: tuple(
+    shadow_visibility(scene, scene_geometry(scene), points)))
+
+
+def _with_shadows(scene: Scene, view: View, light_free: bool) -> View:
+    """A "pixels" or "samples" view with what its shadows need (nothing without shadows)."""
+    if scene.shadows is None:
+        return view
+    if light_free:
+        return dataclasses.replace(view, geometry=_geometry(scene))
+    return dataclasses.replace(view, visibility=_visibility_jit(scene, jnp.asarray(view.points)))
+
+
 def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
                   sqrt_weights: Sequence, samples: bool = True) -> Problem:
     """Rasterizes each scene once and caches what its residual needs (see the module doc).
@@ -276,6 +307,10 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
     """
     views = []
     dtype = jnp.result_type(float)
+    # shadows: capacities sized before the solver traces the shading (with room for a light
+    # to move), and the visibility of fixed lights cached with the fragments
+    scenes = [reserve_shadow_capacities(s) for s in scenes]
+    light_free = any(u.kind == "light" and u.field == "position" for u in layout.units)
     for scene, target, sqrt_w in zip(scenes, targets, sqrt_weights):
         target = np.asarray(target, np.float64)
         sqrt_w = np.asarray(sqrt_w, np.float64)
@@ -289,9 +324,11 @@ def build_problem(scenes: Sequence[Scene], targets: Sequence, layout: Layout,
         fragments = rasterize(scene)
         per_pixel = scene.raster.mode == "hard" and scene.shading == "phong"
         if per_pixel and scene.raster.supersampling == 1:
-            views.append(_pixel_view(scene, fragments, target, sqrt_w))
+            views.append(_with_shadows(scene, _pixel_view(scene, fragments, target, sqrt_w),
+                                       light_free))
         elif per_pixel and samples:
-            views.append(_sample_view(scene, fragments, target, sqrt_w))
+            views.append(_with_shadows(scene, _sample_view(scene, fragments, target, sqrt_w),
+                                       light_free))
         else:
             views.append(View(jnp.asarray(target, dtype), jnp.asarray(sqrt_w, dtype),
                               jnp.zeros((), dtype), geometry=_geometry(scene),

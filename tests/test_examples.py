@@ -68,3 +68,10 @@ def test_anneal_sigma(tmp_path):
     traces = [row[4] for row in r["rows"]]
     assert traces == [traces[0]] * len(traces)
     assert all(row[3] == 0.0 for row in r["rows"][1:])
+
+
+@pytest.mark.slow  # a soft fit with soft shadows and a free light: minutes cold
+def test_light_from_shadow(tmp_path):
+    r = run_example("light_from_shadow", tmp_path)
+    assert r["error"] < 1e-2 * 2.9  # within 1% of the light's distance from the origin
+    assert r["gain"] > 2.0  # the shadow shrinks the standard errors
