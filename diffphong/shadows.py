@@ -16,17 +16,19 @@ does (`raster._sort_pairs`), and each point is tested, with the page's ray-trian
 against the triangles of its tile. The frusta are widened a little, and the boxes too, so that
 rounding never loses a triangle: binning only chooses which exact tests run.
 
-Soft visibility (soft mode): `prod_j (1 - D_j)` over the triangles j that the ray's line meets
-within the same window, with the coverage `D_j = sigmoid(delta_j * c_j^2 / width)` of the
-triangle seen from the light: c_j is the chordal distance, on the unit sphere of directions
-around the light, from P's direction to the spherical triangle of j's corners, delta_j = +1
-inside and -1 outside (docs/SCENE_FORMAT.md). The same binning with a margin finds the
-triangles of coverage above 1e-4; up to `slots` of them per point are kept (more is an
-overflow, reported as the camera's binning reports one) and their coverage is recomputed
-differentiably, so gradients reach the light, the occluders' vertices and the receiver.
+Soft visibility (soft mode): `prod_j (1 - D_j)` over the triangles j whose plane the segment
+from the light to P meets within the same window (at `light + lam_j (P - light)`), with the
+coverage `D_j = sigmoid(delta_j * s_j^2 * c_j^2 / width)`: c_j is the chordal distance, on
+the unit sphere of directions around the light, from P's direction to the spherical triangle
+of j's corners, delta_j = +1 inside and -1 outside, and s_j = max(1, lam_j / (1 - lam_j))
+measures an occluder nearer to P than to the light as seen from P (docs/SCENE_FORMAT.md).
+The same binning with a margin (s_j >= 1 only shrinks it) finds the triangles of coverage
+above 1e-4; up to `slots` of them per point are kept (more is an overflow, reported as the
+camera's binning reports one) and their coverage is recomputed differentiably, so gradients
+reach the light, the occluders' vertices and the receiver.
 
-Capacities (the number of (tile, triangle) pairs, the soft slots per point) are static; the
-needs come back with the rasterizer's `RasterStats`, so `render` grows them like its own.
+Capacities (the number of (tile, triangle) pairs, of triangles not inside one cube face, the
+soft slots per point) are static; the needs come back with the rasterizer's `RasterStats`, so `render` grows them like its own.
 """
 
 from __future__ import annotations
@@ -444,6 +446,16 @@ def _sigmoid(x):
     return jax.nn.sigmoid(x)
 
 
+def sharpening(lam, inside):
+    """`max(1, lam / (1 - lam))^2`: an occluder nearer to the point than to the light (lam >
+    1/2) is seen from the point, where its angle is lam / (1 - lam) times the light's: its
+    shadow sharpens as it nears the receiver (an area light's penumbra), so that a receiver's
+    own neighbouring faces cast none. 1 elsewhere (the margin of the binning holds)."""
+    lam = jnp.where(inside, lam, 0.5)
+    ratio = jnp.maximum(lam / (1.0 - lam), 1.0)
+    return ratio * ratio
+
+
 def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
     """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed."""
     tri = vertices[faces]
@@ -470,7 +482,8 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
             j, buf, n, _ = carry
             face, live = _candidates(bins, base, cnt, near, j, capacity)
             signed, lam, ok = coverage_terms(q, [table[face, i] for i in range(9)], light)
-            take = live & ok & (lam > lam_lo) & (lam < lam_hi) & (signed > threshold)
+            inside = live & ok & (lam > lam_lo) & (lam < lam_hi)
+            take = inside & (signed * sharpening(lam, inside) > threshold)
             buf = tuple(jnp.where(take & (n == s), face, b) for s, b in enumerate(buf))
             return j + 1, buf, n + take, jnp.any(live)
 
@@ -491,10 +504,10 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     signed, lam, ok = coverage_terms(q, [occ[..., i // 3, i % 3] for i in range(9)],
                                      [light_position[i] for i in range(3)])
     dd = jnp.maximum(d, 1e-30)[:, None]
-    lam = sg(lam)
-    take = (kept >= 0) & ok & (lam > s_bias / dd) & (lam < 1.0 - s_bias / dd)
+    take = (kept >= 0) & ok & (sg(lam) > s_bias / dd) & (sg(lam) < 1.0 - s_bias / dd)
     # double where: a dropped slot's coverage is neither used nor differentiated
-    cover = jnp.where(take, jax.nn.sigmoid(jnp.where(take, signed, 0.0) / width), 0.0)
+    x = jnp.where(take, signed * sharpening(lam, take), 0.0) / width
+    cover = jnp.where(take, jax.nn.sigmoid(x), 0.0)
     return jnp.prod(1.0 - cover, -1), (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
 
 

@@ -332,10 +332,10 @@ def _unit(v):
     return np.where(length > 0, v / np.where(length > 0, length, 1.0), 0.0)
 
 
-def soft_coverage(points, position, triangles, width):
-    """(N, F) soft-shadow coverage of docs/SCENE_FORMAT.md: sigmoid(delta c^2 / width), c the
-    chord on the unit sphere around the light from the point's direction to the spherical
-    triangle of the corners' directions, delta +1 inside and -1 outside; and (N, F) the
+def soft_coverage(points, position, triangles):
+    """(None, (N, F) inside, (N, F) c^2) of docs/SCENE_FORMAT.md's soft shadows: c the chord on
+    the unit sphere around the light from the point's direction to the spherical triangle of
+    the corners' directions, inside where the direction lies in it; and (N, F) the
     parameter lam of the triangle's plane on the segment light -> point (hit at
     light + lam (point - light)), NaN where the triangle has zero area or its plane holds the
     light or the segment's direction."""
@@ -355,8 +355,7 @@ def soft_coverage(points, position, triangles, width):
         to_arc = np.sum((q - on_circle) ** 2, -1)
         ends = np.minimum(np.sum((q - u) ** 2, -1), np.sum((q - v) ** 2, -1))
         chord2 = np.minimum(chord2, np.where(within, to_arc, ends))
-    x = np.where(inside, chord2, -chord2) / width
-    coverage = np.where(x >= 0, 1 / (1 + np.exp(-np.abs(x))), np.exp(-np.abs(x)) / (1 + np.exp(-np.abs(x))))
+    coverage = (None, inside, chord2)
     rel = triangles - position  # (F, 3, 3)
     normal = np.cross(rel[:, 1] - rel[:, 0], rel[:, 2] - rel[:, 0])
     det = np.sum(rel[:, 0] * np.cross(rel[:, 1], rel[:, 2]), -1)
@@ -379,9 +378,17 @@ def visibility(scene: Scene, points, position, chunk: int = 512) -> np.ndarray:
         to_light = position - p
         d = np.linalg.norm(to_light, axis=-1)
         if scene.soft:
-            coverage, lam = soft_coverage(p, position, scene.triangles, scene.shadow_width)
+            coverage, lam = soft_coverage(p, position, scene.triangles)
             with np.errstate(invalid="ignore", divide="ignore"):
                 window = (lam > b / d[:, None]) & (lam < 1 - b / d[:, None])
+            # an occluder nearer to the point than to the light is seen from the point: its
+            # chord scaled by lam / (1 - lam) (where that exceeds 1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(window, np.maximum(lam / (1 - lam), 1.0), 1.0) ** 2
+            x = np.where(window, np.where(coverage[1], 1.0, -1.0) * coverage[2] * scale
+                         / scene.shadow_width, -np.inf)
+            coverage = np.where(x >= 0, 1 / (1 + np.exp(-np.abs(x))),
+                                np.exp(-np.abs(x)) / (1 + np.exp(-np.abs(x))))
             take = window & (coverage > COVERAGE_MIN) & (d[:, None] > 2 * b)
             out[start:start + chunk] = np.prod(np.where(take, 1 - coverage, 1.0), -1)
         else:
