@@ -270,8 +270,11 @@ def write_shadow_scene(folder):
                        raster={"mode": "soft", "sigma": 1e-4, "gamma": 1e-3,
                                "faces_per_pixel": 4},
                        shadows={"width": 1e-4})
-    junk = np.concatenate([_junk_mesh()[0][:5], [[0.0, 0.0, 0.0]]]), \
-        np.array([[0, 1, 1], [2, 3, 4], [5, 5, 5]])
+    # faces of exactly zero area (a repeated vertex; all three at one point, as padding makes
+    # them); collinear corners are the rasterizer's case above: rounded in float32 to a sliver
+    # of nonzero area, the camera draws them in soft mode, and float64 does not
+    junk = np.concatenate([_junk_mesh()[0][:2], [[0.0, 0.0, 0.0]]]), \
+        np.array([[0, 1, 1], [2, 2, 2]])
     return write_scene(folder, scene, {"sphere.obj": sphere, "floor.obj": floor,
                                        "junk.obj": junk}), bottom
 

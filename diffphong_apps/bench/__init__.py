@@ -23,6 +23,7 @@ FAMILIES = {
     "ops": "ops",
     "fitting": "fitting_family",
     "mitsuba_fit": "mitsuba_fit",
+    "shadows": "shadows_family",
 }
 
 
