@@ -236,7 +236,7 @@ def _add_to_index(entry, arrays, statics, where, treedef, caps) -> None:
     try:
         path, header = _index_path(entry, arrays, statics, where, treedef)
         known = _read_index(path, header)
-        row = [caps.pairs, caps.per_tile, caps.tile, caps.clip]
+        row = [x if isinstance(x, bool) else int(x) for x in caps]
         if tuple(row) not in known:
             atomic_write_json(path, {"key": header, "capacities": [list(c) for c in known] + [row]})
     except Exception:  # noqa: BLE001 - a read-only or full cache folder: no index
@@ -256,8 +256,13 @@ def stored_capacities(entry: str, scene) -> list:
         path, header = _index_path(entry, arrays, statics, where, treedef)
     except Uncacheable:
         return []
-    return [Capacities(int(p), int(t), int(tile), bool(clip))
-            for p, t, tile, clip in _read_index(path, header)]
+    out = []
+    for row in _read_index(path, header):
+        try:
+            out.append(Capacities(*row))
+        except TypeError:  # written by another version of Capacities: not this program's
+            continue
+    return out
 
 
 def _load_or_export(entry, impl, arrays, statics, where, treedef, extra):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import programs
+from . import programs, shadows
 from .binning import binning_needs, counted_capacities
 from .blend import blend_hard, blend_soft
 from .caches import CAPACITIES, RESERVED, TRACE_COUNTS
@@ -24,12 +24,12 @@ from .clip import clip_faces, unclipped_faces
 from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
                      default_capacities, rasterize_pieces, tile_for, triangle_area2)
 from .scene import Scene
-from .shading import Geometry, scene_geometry, shade
+from .shading import Geometry, scene_geometry, shade, shade_with_needs
 from .sizes import pad_scene
 
 __all__ = ["canonicalize", "capacity_key", "grow_until_fits", "rasterize", "rasterize_geometry",
-           "render", "render_with_capacities", "reserve_capacities", "shade_and_blend",
-           "shade_fragments"]
+           "render", "render_with_capacities", "reserve_capacities", "reserve_shadow_capacities",
+           "shade_and_blend", "shade_fragments", "shadow_visibility"]
 
 
 def rasterize_geometry(scene: Scene, geometry: Geometry,
@@ -63,7 +63,10 @@ def shade_and_blend(scene: Scene, geometry: Geometry,
                     fragments: Fragments) -> Float[Array, "H W 3"]:
     """Steps 7-8 as a traceable function: `fragments` shaded with `scene`'s materials and
     lights and blended (hard or soft, by `scene.raster.mode`) into an (H, W, 3) image."""
-    colours = shade(scene, geometry, fragments)
+    return _blend(scene, fragments, shade(scene, geometry, fragments))
+
+
+def _blend(scene: Scene, fragments: Fragments, colours: Array) -> Float[Array, "H W 3"]:
     if scene.raster.mode == "soft":
         samples = blend_soft(fragments, colours, scene.background, scene.raster.sigma,
                              scene.raster.gamma, scene.camera.near, scene.camera.far)
@@ -89,6 +92,12 @@ def render_with_capacities(scene: Scene, caps: Capacities):
     TRACE_COUNTS["render"] += 1
     geometry = scene_geometry(scene)
     fragments, stats = rasterize_geometry(scene, geometry, caps)
+    if scene.shadows is not None:  # the shadow binning's needs join the rasterizer's
+        scene = shadows.with_capacities(scene, caps)
+        colours, (pairs, wide, slots) = shade_with_needs(scene, geometry, fragments)
+        stats = stats._replace(shadow_pairs_needed=pairs, shadow_wide_needed=wide,
+                               shadow_slots_needed=slots)
+        return _blend(scene, fragments, colours), stats
     return shade_and_blend(scene, geometry, fragments), stats
 
 
@@ -175,6 +184,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             stored = [c for c in programs.stored_capacities("render", scene)
                       if not bool(needs.overflow(c)) and c.tile == caps.tile]
             caps = min(stored, key=lambda c: (c.pairs, c.per_tile, c.clip), default=caps)
+    if scene.shadows is not None and not caps.shadow_pairs:
+        caps = shadows.first_capacities(scene, caps)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -206,7 +217,9 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
         return caps
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
     caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
-                         per_tile=max(caps.per_tile, grown(caps.per_tile)))
+                         per_tile=max(caps.per_tile, grown(caps.per_tile)),
+                         shadow_pairs=grown(caps.shadow_pairs) if caps.shadow_pairs else 0,
+                         shadow_wide=grown(caps.shadow_wide) if caps.shadow_wide else 0)
     CAPACITIES[key] = RESERVED[key] = caps
     return caps
 
@@ -227,3 +240,30 @@ def shade_fragments(scene: Scene, fragments: Fragments) -> Float[Array, "H W 3"]
     """Shades and blends precomputed fragments: exact when the geometry and camera are those
     the fragments were rasterized with (materials, lights, k, background may differ)."""
     return _shade_jit(canonicalize(pad_scene(scene)), fragments)
+
+
+def reserve_shadow_capacities(scene: Scene, factor: float = 2.0) -> Scene:
+    """`scene` with the static capacities of its shadow binning set from a concrete render of
+    it, each multiplied by `factor`: for shading traced with lights or geometry that move (a
+    fit), where capacities cannot grow and an overflow stops with an error. A scene without
+    shadows is returned as it is."""
+    if scene.shadows is None:
+        return scene
+    _, caps = _run_binned(_render_program, shadows.with_capacities(
+        scene, Capacities(1, 1)), None)
+    grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
+    return shadows.with_capacities(scene, caps._replace(
+        shadow_pairs=grown(caps.shadow_pairs), shadow_wide=grown(caps.shadow_wide),
+        shadow_slots=grown(caps.shadow_slots)))
+
+
+def shadow_visibility(scene: Scene, geometry: Geometry, points: Array,
+                      valid: Array | None = None) -> list[Array]:
+    """Per light of `scene` (with shadows), the visibility (..., 1) of world-space `points`
+    among the triangles of `geometry` (`scene_geometry`): 0 or 1 in hard mode (no gradient),
+    the soft visibility in soft mode (SCENE_FORMAT.md). Traceable; an overflow of the shadow
+    capacities (`reserve_shadow_capacities`) stops with an error."""
+    valid = jnp.ones(points.shape[:-1], bool) if valid is None else valid
+    out, needs = shadows.visibilities(scene, geometry, points, valid)
+    flag = shadows.overflowed(needs, scene, geometry.faces.shape[0])
+    return [eqx.error_if(v, flag, shadows.OVERFLOW_MESSAGE) for v in out]

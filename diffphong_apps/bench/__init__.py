@@ -25,6 +25,7 @@ FAMILIES = {
     "mitsuba_fit": "mitsuba_fit",
     "sizes": "sizes",
     "fit_target": "fit_target",
+    "shadows": "shadows_family",
 }
 
 

@@ -1,0 +1,369 @@
+"""Shadows (SCENE_FORMAT.md, "Shadows"; diffphong/shadows.py).
+
+- hard shadows against the page's shadow rays in tests/reference.py (brute force, float64:
+  every triangle of every object, either side, the bias rule; it shares no code with
+  diffphong), in every shading mode, with the core renderer's criterion (at most 1% of pixels
+  off by more than 1e-3, median under 1e-5); the reference's shadows change the image, so a
+  renderer that ignored them could not pass;
+- hand-derived: a point under a single triangle is ambient only, whichever way the triangle
+  faces; an occluder nearer to the receiver than the bias does not shade it;
+- zero-area triangles (the padding of other meshes) never occlude and give finite gradients;
+- overflow of a shadow capacity is grown by render and an error under an outer trace;
+- static switch: without shadows (absent, null, false) the same pytree, jaxpr and image as
+  before; the bias and the width are leaves (no recompile);
+- loading, saving and bad values (naming file and field);
+- soft shadows against the reference's formula (docs/SCENE_FORMAT.md), tending to the hard
+  ones as the width goes to 0, and float64 finite-difference gradients (diffphong.gradcheck)
+  of the light position and of occluder and receiver vertices.
+"""
+
+import dataclasses
+import importlib
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong
+from diffphong.caches import TRACE_COUNTS
+from diffphong.raster import Capacities
+from reference import render_hard, render_soft
+from scenes import (assert_matches_reference, grid_plane, icosphere, material,
+                    orthographic_camera, perspective_camera, rotation, scene_dict, torus,
+                    transformed, write_scene)
+
+render_module = importlib.import_module("diffphong.render")
+
+LIGHT = [{"position": [1.2, 2.2, 1.0], "intensity": 6.0}]
+TWO_LIGHTS = [{"position": [1.2, 2.2, 1.0], "intensity": [4.0, 2.4, 1.2]},
+              {"position": [-2.0, 1.5, 0.5], "intensity": [0.8, 2.0, 4.8]}]
+CAMERA = perspective_camera(eye=(0.0, 1.4, 3.2), target=(0.0, -0.2, 0.0))
+SOFT = {"mode": "soft", "sigma": 1e-4, "gamma": 1e-3, "faces_per_pixel": 4}
+
+
+def _floor(y=-0.7, size=4.0, cells=2):
+    return transformed(grid_plane(size, cells), rotation([1, 0, 0], -90), (0.0, y, 0.0))
+
+
+def _ball(width=40, height=32, **changes):
+    """A ball above the ground, lit from above: its shadow falls on the ground, and its lower
+    half is in its own shadow."""
+    changes = {"camera": CAMERA, "lights": LIGHT, "shadows": {}, **changes}
+    scene = scene_dict([("ball.obj", material()),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       width=width, height=height, **changes)
+    return scene, {"ball.obj": icosphere(2, 0.55), "floor.obj": _floor()}
+
+
+def _two_objects(**changes):
+    """A torus through a ball above the ground, two lights, culling off: shadows of one
+    object on the other, through the torus's hole, and of both on the ground."""
+    changes = {"camera": CAMERA, "lights": TWO_LIGHTS, "shadows": {}, **changes}
+    scene = scene_dict([("ball.obj", material()),
+                        ("torus.obj", material(ambient=[0.05, 0.1, 0.05], diffuse=[0.2, 0.6, 0.3],
+                                               specular=0.6, shininess=40.0)),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       width=40, height=32, **changes)
+    meshes = {"ball.obj": icosphere(2, 0.45),
+              "torus.obj": transformed(torus(0.7, 0.2, 16, 8), rotation([1, 0, 0], 70),
+                                       (0.15, 0.1, 0.1)),
+              "floor.obj": _floor()}
+    return scene, meshes
+
+
+HARD_CASES = {
+    "ball-phong": lambda: _ball(),
+    "ball-gouraud": lambda: _ball(shading="gouraud"),
+    "ball-flat": lambda: _ball(shading="flat"),
+    "ball-orthographic": lambda: _ball(camera=orthographic_camera(
+        eye=(0.0, 1.4, 3.2), target=(0.0, -0.2, 0.0), ortho_height=3.0)),
+    "ball-bias-0.02": lambda: _ball(shadows={"bias": 0.02}),
+    "two-objects-nocull-two-lights": lambda: _two_objects(cull_backfaces=False),
+    "two-objects-gouraud": lambda: _two_objects(shading="gouraud"),
+    "two-objects-flat": lambda: _two_objects(shading="flat", lights=LIGHT),
+    # the light below the floor: the floor's back shades everything above it
+    "light-below-floor": lambda: _ball(lights=[{"position": [0.5, -1.5, 0.5], "intensity": 6.0}],
+                                       cull_backfaces=False),
+}
+
+
+@pytest.mark.parametrize("case", list(HARD_CASES))
+def test_hard_shadows_match_reference(tmp_path, case):
+    scene, meshes = HARD_CASES[case]()
+    path = write_scene(tmp_path, scene, meshes)
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    reference = render_hard(scene, tmp_path)
+    unshadowed = render_hard(dict(scene, shadows=None), tmp_path)
+    assert (np.abs(reference - unshadowed).max(-1) > 1e-2).mean() > 0.02  # shadows show
+    assert_matches_reference(image, reference, tolerance=1e-3, max_fraction=0.01,
+                             median_max=1e-5)
+
+
+def test_hard_shadows_match_reference_in_float64(tmp_path, x64):
+    scene, meshes = _two_objects(cull_backfaces=False)
+    path = write_scene(tmp_path, scene, meshes)
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    assert image.dtype == np.float64
+    assert_matches_reference(image, render_hard(scene, tmp_path), tolerance=1e-9,
+                             max_fraction=0.01, median_max=1e-12)
+
+
+# ----------------------------------------------------------------------------- hand-derived
+
+
+def _roof(tmp_path, flip=False, height=0.5, bias=None):
+    """An orthographic camera looking straight down on a floor (y = 0, 21 x 21 pixels over
+    [-1, 1]^2, image x along world x, image up along world -z), a light straight above at
+    height 2, and a small triangle (the roof) at `height` between them, facing down (culled:
+    the camera sees the floor under it) or up (`flip`). No attenuation."""
+    roof = np.array([[-0.3, height, -0.3], [0.3, height, -0.3], [0.0, height, 0.4]])
+    faces = np.array([[0, 2, 1]]) if flip else np.array([[0, 1, 2]])  # normal up / down
+    camera = orthographic_camera(eye=(0.0, 3.0, 0.0), target=(0.0, 0.0, 0.0),
+                                 up=(0.0, 0.0, -1.0), ortho_height=2.0)
+    scene = scene_dict([("floor.obj", {"ambient": 0.25, "diffuse": 0.5, "specular": 0.0,
+                                       "shininess": 1.0}),
+                        ("roof.obj", {"ambient": 0.0, "diffuse": 0.0, "specular": 0.0,
+                                      "shininess": 1.0})],
+                       width=21, height=21, camera=camera, ambient_light=1.0,
+                       lights=[{"position": [0.0, 2.0, 0.0], "intensity": 1.0}],
+                       attenuation_k=None, shadows={} if bias is None else {"bias": bias})
+    meshes = {"floor.obj": _floor(0.0, 2.0, 1), "roof.obj": (roof, faces)}
+    path = write_scene(tmp_path, scene, meshes)
+    return np.asarray(diffphong.render(diffphong.load_scene(path)))[..., 0]
+
+
+def _lit(x, z):
+    """The floor's colour at (x, 0, z) lit by the light at (0, 2, 0): ambient 0.25 plus
+    diffuse 0.5 N.L with N.L = 2 / |(x, 2, z)|."""
+    return 0.25 + 0.5 * 2.0 / np.sqrt(x * x + 4.0 + z * z)
+
+
+def test_hand_derived_shadow_either_side_and_bias(tmp_path):
+    """The roof's shadow on the floor is the roof scaled by 2 / (2 - 0.5) = 4/3 about the
+    light's foot: its near edge at z = -0.4. Pixel (row 6, column 10) is the floor point
+    (0, 0, -0.381): in shadow, outside the roof's own outline (z >= -0.3), so ambient only
+    whichever way the roof faces; (row 10, column 2), the point (-0.762, 0, 0), is lit. A
+    roof 0.01 above the floor shades the point under it with the default bias (2.8e-4), and
+    not with a bias of 0.02."""
+    x = lambda j: 2 * (j + 0.5) / 21 - 1
+    down = _roof(tmp_path / "down")
+    np.testing.assert_allclose(down[6, 10], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(down[10, 10], 0.25, rtol=1e-6)  # under the roof
+    np.testing.assert_allclose(down[10, 2], _lit(x(2), 0.0), rtol=1e-5)
+    up = _roof(tmp_path / "up", flip=True)
+    np.testing.assert_allclose(up[6, 10], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(up[10, 10], 0.0, atol=1e-7)  # the roof itself, black
+    outside = up != 0.0
+    assert outside.mean() > 0.8
+    np.testing.assert_array_equal(up[outside], down[outside])
+    np.testing.assert_allclose(_roof(tmp_path / "low", height=0.01)[10, 10], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(_roof(tmp_path / "biased", height=0.01, bias=0.02)[10, 10],
+                               _lit(0.0, 0.0), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- padding, overflow
+
+
+def _padded(mesh, count=8):
+    """The mesh with `count` zero-area faces (0, 0, 0) appended, as padding makes them."""
+    vertices, faces = mesh
+    return vertices, np.concatenate([faces, np.zeros((count, 3), np.int64)])
+
+
+def test_zero_area_faces_never_occlude(tmp_path):
+    """Degenerate faces whose corners are one vertex (other meshes' padding) change neither
+    the hard nor the soft image, and the soft gradient stays finite."""
+    for raster in ({"mode": "hard"}, SOFT):
+        scene, meshes = _ball(raster=raster)
+        plain = diffphong.load_scene(write_scene(tmp_path / "plain", scene, meshes))
+        meshes = {name: _padded(mesh) for name, mesh in meshes.items()}
+        with pytest.warns(UserWarning, match="degenerate"):
+            padded = diffphong.load_scene(write_scene(tmp_path / "padded", scene, meshes))
+        np.testing.assert_array_equal(np.asarray(diffphong.render(padded)),
+                                      np.asarray(diffphong.render(plain)))
+    grads = jax.grad(lambda s: jnp.sum(diffphong.render(s) ** 2), allow_int=True)(padded)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads)
+               if g.dtype != jax.dtypes.float0)
+
+
+def test_shadow_overflow_is_grown_or_raised(tmp_path):
+    """Capacities far too small for the shadow binning: render grows them (the same image as
+    with counted capacities); under an outer jit, where they cannot grow, it stops with an
+    error instead of dropping triangles."""
+    scene, meshes = _ball()
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    image = np.asarray(diffphong.render(loaded))
+    caps = render_module.counted_capacities(render_module.canonicalize(loaded))
+    tiny = caps._replace(shadow_pairs=16, shadow_wide=1, shadow_slots=1)
+    np.testing.assert_array_equal(np.asarray(diffphong.render(loaded, capacities=tiny)), image)
+    traced = eqx.filter_jit(lambda s: diffphong.render(s, capacities=tiny))
+    with pytest.raises(Exception, match="capacity exceeded"):
+        jax.block_until_ready(traced(loaded))
+
+
+# ----------------------------------------------------------------------------- static switch
+
+
+def _jaxpr(scene) -> str:
+    scene = render_module.canonicalize(scene)
+    caps = render_module.counted_capacities(scene)
+    return str(jax.make_jaxpr(lambda s: render_module.render_with_capacities(s, caps)[0])(scene))
+
+
+def test_without_shadows_the_program_is_unchanged(tmp_path):
+    """No "shadows" key, null and false: one pytree structure, one jaxpr, one image; shadows
+    on change the program; the bias and the width are leaves (no recompile)."""
+    scene, meshes = _ball()
+    loads = [diffphong.load_scene(write_scene(tmp_path / str(i), dict(scene, shadows=value),
+                                              meshes))
+             for i, value in enumerate((None, False))]
+    del scene["shadows"]
+    absent = diffphong.load_scene(write_scene(tmp_path / "absent", scene, meshes))
+    assert absent.shadows is None
+    for other in loads:
+        assert jax.tree_util.tree_structure(other) == jax.tree_util.tree_structure(absent)
+        assert _jaxpr(other) == _jaxpr(absent)
+        np.testing.assert_array_equal(np.asarray(diffphong.render(other)),
+                                      np.asarray(diffphong.render(absent)))
+    shadowed = diffphong.load_scene(write_scene(tmp_path / "on", dict(scene, shadows=True),
+                                                meshes))
+    assert _jaxpr(shadowed) != _jaxpr(absent)
+    base = np.asarray(diffphong.render(shadowed))
+    before = TRACE_COUNTS["render"]
+    moved = eqx.tree_at(lambda s: s.shadows.bias, shadowed, jnp.asarray(0.3))
+    widened = eqx.tree_at(lambda s: s.shadows.width, shadowed, jnp.asarray(5e-4))
+    assert np.abs(np.asarray(diffphong.render(moved)) - base).max() > 1e-2
+    np.testing.assert_array_equal(np.asarray(diffphong.render(widened)), base)  # hard mode
+    assert TRACE_COUNTS["render"] == before
+
+
+# ----------------------------------------------------------------------------- file format
+
+
+def test_shadows_load_and_round_trip(tmp_path):
+    scene, meshes = _ball(shadows=True)
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    corners = np.concatenate([meshes["ball.obj"][0], meshes["floor.obj"][0]])
+    diagonal = np.linalg.norm(corners.max(0) - corners.min(0))
+    np.testing.assert_allclose(float(loaded.shadows.bias), 1e-4 * diagonal, rtol=1e-6)
+    assert float(loaded.shadows.width) == pytest.approx(1e-4)
+    out = tmp_path / "saved.json"
+    diffphong.save_scene(eqx.tree_at(lambda s: s.shadows.width, loaded, jnp.asarray(5e-4)), out)
+    data = json.loads(out.read_text())
+    assert data["shadows"]["width"] == pytest.approx(5e-4)
+    assert data["shadows"]["bias"] == pytest.approx(1e-4 * diagonal, rel=1e-6)
+    again = diffphong.load_scene(out)
+    assert float(again.shadows.width) == pytest.approx(5e-4)
+    assert jax.tree_util.tree_structure(again) == jax.tree_util.tree_structure(loaded)
+    diffphong.save_scene(diffphong.load_scene(write_scene(tmp_path / "off", dict(
+        scene, shadows=None), meshes)), tmp_path / "off.json")
+    assert "shadows" not in json.loads((tmp_path / "off.json").read_text())
+
+
+BAD = {
+    "number": (3, ["shadows", "expected true, false, null or an object"]),
+    "string": ("yes", ["shadows", "expected true"]),
+    "negative-bias": ({"bias": -0.1}, ["shadows.bias", "-0.1", ">= 0"]),
+    "bias-not-number": ({"bias": "small"}, ["shadows.bias", "expected a number"]),
+    "zero-width": ({"width": 0}, ["shadows.width", "(0, 0.001]"]),
+    "wide-width": ({"width": 0.5}, ["shadows.width", "0.5"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_shadows_name_file_and_field(tmp_path, case):
+    value, words = BAD[case]
+    scene, meshes = _ball(shadows=value)
+    with pytest.raises(diffphong.DiffphongError) as info:
+        diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    message = str(info.value)
+    assert str(tmp_path / "scene.json") in message
+    for word in words:
+        assert word in message, message
+
+
+def test_unknown_shadow_key_warns(tmp_path):
+    scene, meshes = _ball(shadows={"softness": 1})
+    with pytest.warns(UserWarning, match="shadows.softness"):
+        diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+
+
+# ----------------------------------------------------------------------------- soft shadows
+
+
+def _soft_ball(width):
+    return _ball(raster=SOFT, shadows={"width": width})
+
+
+@pytest.mark.parametrize("width", [1e-3, pytest.param(1e-4, marks=pytest.mark.slow)])
+def test_soft_shadows_match_reference(tmp_path, width):
+    """Soft visibility against the reference's formula (docs/SCENE_FORMAT.md), with the soft
+    renderer's criterion (test_soft_vs_reference.py: median under 1e-6, 1e-4 off ties) except
+    that 0.5% of pixels may differ by up to 1e-3: an occluder near the receiver is sharpened
+    by (lam / (1 - lam))^2, so its coverage is steep there and float32 rounding shows
+    (measured at width 1e-3: 2 of 3072 pixels above 1e-4, at most 1.6e-4)."""
+    scene, meshes = _soft_ball(width)
+    image = np.asarray(diffphong.render(diffphong.load_scene(write_scene(tmp_path, scene,
+                                                                         meshes))))
+    reference, ties = render_soft(scene, tmp_path, return_ties=True)
+    hard, _ = render_soft(scene, tmp_path, return_ties=True, hard_shadows=True)
+    assert (np.abs(reference - hard).max(-1) > 1e-3).mean() > 0.01  # the penumbra shows
+    assert ties.mean() < 0.1
+    assert_matches_reference(image[~ties], reference[~ties], tolerance=1e-4,
+                             max_fraction=0.005, median_max=1e-6)
+    assert np.abs(image[~ties] - reference[~ties]).max() < 1e-3
+
+
+def test_soft_shadows_tend_to_hard(tmp_path):
+    """As the width goes to 0 the soft image goes to the soft render with the page's hard
+    shadow rays: fewer pixels differ at each step, and at 1e-8 almost none (a pixel whose
+    point lies within about sqrt(1e-8) rad of a shadow's edge as seen from the light may
+    still differ)."""
+    scene, meshes = _soft_ball(1e-3)
+    loaded = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    hard, _ = render_soft(scene, tmp_path, return_ties=True, hard_shadows=True)
+    fractions = []
+    for width in (1e-3, 1e-5, 1e-8):
+        image = np.asarray(diffphong.render(eqx.tree_at(lambda s: s.shadows.width, loaded,
+                                                        jnp.asarray(width))))
+        fractions.append((np.abs(image - hard).max(-1) > 1e-3).mean())
+    assert fractions[0] > fractions[1] > fractions[2], fractions
+    assert fractions[0] > 0.02 and fractions[2] < 0.005, fractions
+
+
+def _gradient_scene(tmp_path):
+    """A coarse ball above a floor, small: the shadow's edge crosses many of its pixels."""
+    scene = scene_dict([("ball.obj", material()),
+                        ("floor.obj", material(diffuse=[0.4, 0.4, 0.5], specular=0.2))],
+                       width=20, height=16, camera=CAMERA, lights=LIGHT,
+                       raster={"mode": "soft", "sigma": 1e-3, "gamma": 1e-2,
+                               "faces_per_pixel": 4},
+                       shadows={"width": 1e-3})
+    meshes = {"ball.obj": icosphere(1, 0.55), "floor.obj": _floor(cells=1)}
+    return diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+
+
+@pytest.mark.slow  # a soft float64 gradient through the shadow loop: ~80 s cold
+def test_soft_shadow_gradients(tmp_path, x64):
+    """Float64 central finite differences (diffphong.gradcheck) of the light position, the
+    occluder's (ball's) and the receiver's (floor's) vertices and the width, through the
+    soft shadow; and the shadow carries them: the light's gradient differs from that of the
+    same scene without shadows. The width is checked with a step of 1e-9 (the default's
+    1e-6 is a thousandth of the width, and moves the 1e-4 coverage cutoff across a few
+    occluders: jumps of 1e-4 that a central difference reads as a 2e-3 relative error)."""
+    scene = _gradient_scene(tmp_path)
+    names = ["lights[0].position", "objects[0].mesh.vertices", "objects[1].mesh.vertices"]
+    report = diffphong.gradcheck(scene, params=names)
+    assert report.ok, report.table()
+    assert {r.parameter for r in report.rows} == set(names)
+    width = diffphong.gradcheck(scene, params=["shadows.width"], eps=1e-9)
+    assert width.ok, width.table()
+    assert abs(width.rows[0].reverse) > 1e-2
+    plain = diffphong.gradcheck(dataclasses.replace(scene, shadows=None),
+                                params=["lights[0].position"], mode="reverse")
+    with_shadow = [r.reverse for r in report.rows if r.parameter == "lights[0].position"]
+    without = [r.reverse for r in plain.rows]
+    assert max(abs(a - b) for a, b in zip(with_shadow, without)) > 1e-3 * max(map(abs, without))
