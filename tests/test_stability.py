@@ -338,8 +338,8 @@ def test_shadow_hard_cases_finite(tmp_path, mode):
     coarse sphere's own terminator; zero-area faces. Images and gradients (every leaf) finite
     in float32 and float64, and the two precisions agree on the image (as above: at most 2% of
     pixels by more than 1e-4, none by more than 5e-3) except where the light lies in the
-    floor's plane (`EDGE_ON`). A light inside the closed sphere reaches
-    nothing outside it: the image is that of the unlit scene."""
+    floor's plane (`EDGE_ON`). A light inside the closed sphere reaches nothing outside it in
+    hard mode (the image is that of the unlit scene); in soft mode only through the seams."""
     path, bottom = write_shadow_scene(tmp_path)
     runs = {x64: _shadow_run(path, bottom, mode, x64) for x64 in (False, True)}
     for x64, res in runs.items():
@@ -353,5 +353,10 @@ def test_shadow_hard_cases_finite(tmp_path, mode):
             continue
         assert np.mean(diff > 1e-4) <= 0.02 and diff.max() <= 5e-3, (mode, name, diff.max())
     res = runs[True]
-    np.testing.assert_allclose(res["light-inside-sphere"][0], res["unlit"][0], atol=1e-12)
+    inside = np.abs(res["light-inside-sphere"][0] - res["unlit"][0]).max(-1)
+    if mode == "hard":
+        assert inside.max() < 1e-12
+    else:  # soft: light leaks through the sphere's seams (docs/SCENE_FORMAT.md): two faces
+        # sharing an edge each cover about half, and (1 - 1/2)^2 = 1/4 gets through
+        assert np.median(inside) < 1e-12 and inside.max() < 0.3, inside.max()
     assert np.abs(res["base"][0] - res["unlit"][0]).max() > 0.05  # the base scene is lit
