@@ -90,7 +90,13 @@ HARD_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(HARD_CASES))
+#: the default run's cases (each scene structure compiles its own shadow pass, ~10 s); the
+#: rest runs in the slow step
+FAST_CASES = ("ball-phong", "two-objects-gouraud")
+
+
+@pytest.mark.parametrize("case", [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
+                                  for c in HARD_CASES])
 def test_hard_shadows_match_reference(tmp_path, case):
     scene, meshes = HARD_CASES[case]()
     path = write_scene(tmp_path, scene, meshes)
@@ -102,6 +108,7 @@ def test_hard_shadows_match_reference(tmp_path, case):
                              median_max=1e-5)
 
 
+@pytest.mark.slow
 def test_hard_shadows_match_reference_in_float64(tmp_path, x64):
     scene, meshes = _two_objects(cull_backfaces=False)
     path = write_scene(tmp_path, scene, meshes)
@@ -173,6 +180,7 @@ def _padded(mesh, count=8):
     return vertices, np.concatenate([faces, np.zeros((count, 3), np.int64)])
 
 
+@pytest.mark.slow
 def test_zero_area_faces_never_occlude(tmp_path):
     """Degenerate faces whose corners are one vertex (other meshes' padding) change neither
     the hard nor the soft image, and the soft gradient stays finite."""
@@ -188,6 +196,7 @@ def test_zero_area_faces_never_occlude(tmp_path):
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
 
 
+@pytest.mark.slow
 def test_shadow_overflow_is_grown_or_raised(tmp_path):
     """Capacities far too small for the shadow binning: render grows them (the same image as
     with counted capacities); under an outer jit, where they cannot grow, it stops with an
@@ -297,7 +306,8 @@ def _soft_ball(width):
     return _ball(raster=SOFT, shadows={"width": width})
 
 
-@pytest.mark.parametrize("width", [1e-3, pytest.param(1e-4, marks=pytest.mark.slow)])
+@pytest.mark.slow  # the soft shadow pass compiles in ~50 s
+@pytest.mark.parametrize("width", [1e-3, 1e-4])
 def test_soft_shadows_match_reference(tmp_path, width):
     """Soft visibility against the reference's formula (docs/SCENE_FORMAT.md), with the soft
     renderer's criterion (test_soft_vs_reference.py: median under 1e-6, 1e-4 off ties) except
@@ -316,6 +326,7 @@ def test_soft_shadows_match_reference(tmp_path, width):
     assert np.abs(image[~ties] - reference[~ties]).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_soft_shadows_tend_to_hard(tmp_path):
     """As the width goes to 0 the soft image goes to the soft render with the page's hard
     shadow rays: fewer pixels differ at each step, and at 1e-8 almost none (a pixel whose

@@ -331,7 +331,8 @@ def _shadow_run(path, bottom, mode, x64):
         jax.config.update("jax_enable_x64", previous)
 
 
-@pytest.mark.parametrize("mode", ["hard", pytest.param("soft", marks=pytest.mark.slow)])
+@pytest.mark.slow  # hard ~60 s, soft ~4 min cold
+@pytest.mark.parametrize("mode", ["hard", "soft"])
 def test_shadow_hard_cases_finite(tmp_path, mode):
     """Shadows on hard cases: a light on a surface (a sphere vertex, with k = 0, and inside the
     floor), inside the closed sphere, grazing the floor; the floor touching the sphere; the
