@@ -24,13 +24,13 @@ def main() -> None:
 
     floor = plane(6.0)  # in z = 0 facing +z: turned to face +y
     floor = (floor[0][:, [0, 2, 1]] * [1.0, 1.0, -1.0] + [0.0, -0.8, 0.0], floor[1])
-    ring = torus(0.55, 0.16, 48, 24)
+    ring = torus(0.55, 0.16, 32, 12)
     ring = (ring[0] @ np.array([[1, 0, 0], [0, 0.5, -0.866], [0, 0.866, 0.5]]).T
             + [0.9, -0.2, -0.3], ring[1])
-    ball = icosphere(4)
+    ball = icosphere(3)
     ball = (ball[0] * 0.55 + [-0.6, -0.25, 0.2], ball[1])
     scene = {
-        "image": {"width": 256, "height": 192, "background": [0.02, 0.02, 0.03]},
+        "image": {"width": 192, "height": 144, "background": [0.02, 0.02, 0.03]},
         "camera": {"eye": [0.0, 2.0, 4.2], "target": [0.0, -0.4, 0.0], "fov_y_deg": 40.0,
                    "near": 0.5, "far": 20.0},
         "ambient_light": 0.12,
@@ -52,9 +52,9 @@ def main() -> None:
         shadowed = diffphong.load_scene(path)
         plain = dataclasses.replace(shadowed, shadows=None)
         soft = dataclasses.replace(shadowed, raster=dataclasses.replace(
-            shadowed.raster, mode="soft", faces_per_pixel=4))
+            shadowed.raster, mode="soft", faces_per_pixel=2))
         images = [np.asarray(diffphong.render(s)) for s in (plain, shadowed, soft)]
-    gap = np.ones((192, 4, 3))
+    gap = np.ones((144, 4, 3))
     row = np.concatenate([images[0], gap, images[1], gap, images[2]], 1)
     diffphong.write_image(OUT, row)
     print(f"wrote {OUT}")
