@@ -377,3 +377,28 @@ def test_soft_shadow_gradients(tmp_path, x64):
     with_shadow = [r.reverse for r in report.rows if r.parameter == "lights[0].position"]
     without = [r.reverse for r in plain.rows]
     assert max(abs(a - b) for a, b in zip(with_shadow, without)) > 1e-3 * max(map(abs, without))
+
+
+# ----------------------------------------------------------------------------- fitting
+
+
+@pytest.mark.slow  # two fits, each compiling its solver (~40 s)
+def test_fit_with_cached_visibility(tmp_path):
+    """A hard per-pixel fit of both objects' diffuse reflectance from a shadowed image: with
+    shadows the visibility is cached with the fragments (the lights are fixed) and the
+    reflectances come back exactly; the same fit without shadows cannot explain the shadow."""
+    import fitting
+
+    scene, meshes = _ball()
+    truth = diffphong.load_scene(write_scene(tmp_path, scene, meshes))
+    target = np.asarray(diffphong.render(truth))
+    start = eqx.tree_at(lambda s: (s.objects[0].material.diffuse, s.objects[1].material.diffuse),
+                        truth, (jnp.asarray([0.3, 0.3, 0.3]), jnp.asarray([0.8, 0.8, 0.8])))
+    fitted = fitting.fit(start, target, "diffuse")
+    for i in range(2):
+        np.testing.assert_allclose(np.asarray(fitted.scene.objects[i].material.diffuse),
+                                   np.asarray(truth.objects[i].material.diffuse), rtol=1e-4)
+    blind = fitting.fit(dataclasses.replace(start, shadows=None), target, "diffuse")
+    error = np.abs(np.asarray(blind.scene.objects[1].material.diffuse)
+                   - np.asarray(truth.objects[1].material.diffuse)).max()
+    assert error > 0.01, error
