@@ -92,7 +92,7 @@ HARD_CASES = {
 
 #: the default run's cases (each scene structure compiles its own shadow pass, ~10 s); the
 #: rest runs in the slow step
-FAST_CASES = ("ball-phong", "two-objects-gouraud")
+FAST_CASES = ("ball-phong",)
 
 
 @pytest.mark.parametrize("case", [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
