@@ -343,6 +343,7 @@ def test_bad_new_keys_name_file_and_field(tmp_path, case):
 # ----------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow  # ~23 s cold: float64 gradcheck of every new leaf (slow step)
 def test_gradcheck_new_leaves_hard(tmp_path, x64):
     """Float64 finite differences of the attenuation coefficients, and of the Blinn lobe's
     specular and shininess, through a supersampled hard render of two objects."""
@@ -399,6 +400,7 @@ def test_fit_names_of_attenuation(tmp_path):
         fitting.make_layout("attenuation_quadratic", [none])
 
 
+@pytest.mark.slow  # ~13 s cold: two fits (slow step)
 def test_fit_recovers_attenuation_coefficients(tmp_path, x64):
     """Intensity known: the constant and quadratic terms are recovered from 30% off."""
     import fitting

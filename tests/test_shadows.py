@@ -148,6 +148,7 @@ def _lit(x, z):
     return 0.25 + 0.5 * 2.0 / np.sqrt(x * x + 4.0 + z * z)
 
 
+@pytest.mark.slow  # ~10 s cold; the reference scene stays in the default run
 def test_hand_derived_shadow_either_side_and_bias(tmp_path):
     """The roof's shadow on the floor is the roof scaled by 2 / (2 - 0.5) = 4/3 about the
     light's foot: its near edge at z = -0.4. Pixel (row 6, column 10) is the floor point

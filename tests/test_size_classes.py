@@ -80,7 +80,8 @@ def test_padding_is_degenerate_and_leaves_the_users_scene_alone():
 
 @pytest.mark.parametrize("mode,shading", [
     ("hard", "phong"), pytest.param("hard", "gouraud", marks=pytest.mark.slow),
-    pytest.param("hard", "flat", marks=pytest.mark.slow), ("soft", "phong")])
+    pytest.param("hard", "flat", marks=pytest.mark.slow),
+    pytest.param("soft", "phong", marks=pytest.mark.slow)])
 def test_padded_frame_equals_unpadded(mode, shading):
     """The same capacities, with and without the padding: the padding changes nothing. (The
     binning capacities are a choice of their own: soft mode's depth keys share their bits
@@ -113,6 +114,7 @@ def test_meshes_of_one_class_compile_once():
     assert np.abs(images[-1] - want).max() <= 1e-6
 
 
+@pytest.mark.slow  # ~12 s cold: a vmapped program of its own
 def test_vmap_over_mixed_meshes_equals_the_loop():
     scenes = [_scene(mesh, 48, 40) for mesh in ONE_CLASS.values()]
     scenes.append(_scene(meshes.icosphere(1), 48, 40))  # another class: padded up to the largest
@@ -134,6 +136,7 @@ def test_stack_scenes_says_what_does_not_stack():
         diffphong.stack_scenes([])
 
 
+@pytest.mark.slow  # ~21 s cold: two gradient programs
 def test_gradient_over_the_whole_scene_reaches_the_users_arrays():
     scene = _scene(ONE_CLASS["uv sphere 20x40"], 40, 32)
     diffphong.render(scene)
@@ -208,6 +211,7 @@ def test_a_never_seen_mesh_of_a_stored_class_compiles_nothing(tmp_path):
     assert "(no compilation: program from the persistent cache)" in lines[1], lines
 
 
+@pytest.mark.slow  # ~8 s cold
 def test_fragments_of_a_padded_multi_object_scene_shade_back_to_the_render():
     """`rasterize` gives face ids of the padded meshes (object 1's faces start after object
     0's padded class); `shade_fragments` pads the same way, so the two halves still make
