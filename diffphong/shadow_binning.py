@@ -1,0 +1,276 @@
+"""The light's view of the shadow rays (diffphong/shadows.py): a cube map of GRID x GRID
+tiles a face around each point light, every triangle boxed into the tiles it can shadow
+(`face_boxes`, `bin_faces`, with the camera's sort-based binning), points into their tile
+(`point_tiles`), and the host-side count of what the binning needs (`host_needs`)."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from .numerics import safe_normalize
+from .raster import _sort_pairs
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _unit(a):
+    sq = _dot(a, a)
+    ok = sq > 0
+    inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    return tuple(x * inv for x in a)
+
+#: tiles per side of each of the six cube faces around a light
+GRID = 64
+#: levels of the distance bounds that order each tile's triangles
+BOUND_LEVELS = (1 << 15) - 1
+#: the frusta of the cube faces are widened by this much (face units), and every box too, so
+#: that a direction on a face's border, or rounded across it, finds its triangles
+SLACK = 1e-3
+#: points tested together in one step of the shadow loop
+CHUNK = 4096
+#: coverage below which a triangle takes no part in soft visibility (as in soft blending)
+COVERAGE_MIN = 1e-4
+COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
+#: largest soft-shadow width accepted: the binning margin assumes small angles (the chordal
+#: margin sqrt(width * logit) stays below 0.1 rad)
+MAX_WIDTH = 1e-3
+#: soft slots when nothing has been counted yet
+DEFAULT_SLOTS = 8
+
+
+def default_bias(vertices: np.ndarray) -> float:
+    """1e-4 times the diagonal of the bounding box of all vertices (SCENE_FORMAT.md)."""
+    if vertices.size == 0:
+        return 0.0
+    return 1e-4 * float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+
+
+# ----------------------------------------------------------------------------- binning
+
+
+#: per cube face (+x, -x, +y, -y, +z, -z): which axes are its x, y and z, and z's sign
+_FRAME_AXES = np.array([[(a + 1) % 3, (a + 2) % 3, a] for a in (0, 0, 1, 1, 2, 2)])
+_FRAME_SIGNS = np.array([[1.0, 1.0, 1.0 - 2.0 * (f % 2)] for f in range(6)])
+
+
+def _corner_ray_hits(x, y, z, k, xp):
+    """Whether the four corner rays (+-k, +-k, 1) of each face's frustum meet each triangle
+    (corners x, y, z: (6, F, 3) in the faces' frames), either side, beyond the light: (6, F, 4)."""
+    o = [(x[..., i], y[..., i], z[..., i]) for i in range(3)]
+    e1 = tuple(o[1][i] - o[0][i] for i in range(3))
+    e2 = tuple(o[2][i] - o[0][i] for i in range(3))
+    s = tuple(-o[0][i] for i in range(3))
+    q = _cross(s, e1)
+    hits = []
+    for sx, sy in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
+        d = (sx * k, sy * k, 1.0)
+        p = _cross(d, e2)
+        det = _dot(e1, p)
+        ok = det != 0
+        inv = 1.0 / xp.where(ok, det, 1.0)
+        b1 = _dot(s, p) * inv
+        b2 = _dot(d, q) * inv
+        t = _dot(e2, q) * inv
+        hits.append(ok & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0))
+    return xp.stack(hits, -1)
+
+
+def face_boxes(dirs, margin, xp=jnp):
+    """Per cube face (6) and triangle (F): the tile box [tx0, tx1] x [ty0, ty1] of the
+    triangle's directions (corners `dirs` (F, 3, 3), light at the origin) widened by `margin`
+    (radians), and whether it is on that face at all. NumPy (host counts) or JAX."""
+    k = 1.0 + SLACK + 4.0 * margin
+    pad = SLACK + 4.0 * margin
+    x, y, z = (xp.stack([sign[i] * dirs[:, :, axes[i]] for axes, sign in
+                         zip(_FRAME_AXES.tolist(), _FRAME_SIGNS.tolist())])
+               for i in range(3))  # (6, F, 3): each face's frame, per corner
+    # the clipped polygon's possible corners: the triangle's corners, its edges' crossings
+    # of the frustum's planes a x + b y - k z = 0, and the frustum's corner rays
+    xn, yn, zn = (xp.roll(w, -1, axis=-1) for w in (x, y, z))  # each edge's other end
+    px, py, pz, pok = [x], [y], [z], [xp.ones(x.shape, bool)]
+    for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        gi, gj = a * x + b * y - k * z, a * xn + b * yn - k * zn
+        cross = (gi * gj <= 0) & (gi != gj)
+        t = gi / xp.where(cross, gi - gj, 1.0)
+        px.append(x + t * (xn - x))
+        py.append(y + t * (yn - y))
+        pz.append(z + t * (zn - z))
+        pok.append(cross)
+    px, py, pz, pok = (xp.concatenate(w, -1) for w in (px, py, pz, pok))  # (6, F, 15)
+    tol = k * (1 + 1e-6)
+    pok = pok & (pz > 0) & (xp.abs(px) <= tol * pz) & (xp.abs(py) <= tol * pz)
+    safe = xp.where(pok, pz, 1.0)
+    u, v = xp.clip(px / safe, -k, k), xp.clip(py / safe, -k, k)
+    hits = _corner_ray_hits(x, y, z, k, xp)  # (6, F, 4)
+    cu = xp.broadcast_to(xp.asarray([-1.0, -1.0, 1.0, 1.0]) * k, hits.shape)
+    cv = xp.broadcast_to(xp.asarray([-1.0, 1.0, -1.0, 1.0]) * k, hits.shape)
+    u, v, ok = (xp.concatenate(w, -1) for w in ((u, cu), (v, cv), (pok, hits)))
+    any_ok = xp.any(ok, -1)
+    tile = lambda w: xp.clip(xp.floor((xp.where(any_ok, w, 0.0) + 1.0) * (GRID / 2.0)),
+                             0, GRID - 1).astype(np.int32)
+    return (tile(xp.min(xp.where(ok, u, np.inf), -1) - pad),
+            tile(xp.max(xp.where(ok, u, -np.inf), -1) + pad),
+            tile(xp.min(xp.where(ok, v, np.inf), -1) - pad),
+            tile(xp.max(xp.where(ok, v, -np.inf), -1) + pad), any_ok)  # each (6, F)
+
+
+def _tile(w, ok, xp):
+    return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (GRID / 2.0)), 0,
+                   GRID - 1).astype(np.int32)
+
+
+def _major_face(q, xp):
+    """The cube face of directions q (..., 3): the largest axis (the lower axis on a tie),
+    its sign (+ first on a tie, the face 2 axis + (negative))."""
+    a = xp.abs(q)
+    axis = xp.where((a[..., 0] >= a[..., 1]) & (a[..., 0] >= a[..., 2]), 0,
+                    xp.where(a[..., 1] >= a[..., 2], 1, 2))
+    major = xp.take_along_axis(q, axis[..., None], -1)[..., 0]
+    return (2 * axis + (major < 0)).astype(np.int32)
+
+
+def point_tiles(q: Array) -> Array:
+    """The tile of each direction q (N, 3) from the light: its cube face and the tile of
+    (u, v) on it."""
+    face = _major_face(q, jnp)
+    frame = jnp.take_along_axis(q, jnp.asarray(_FRAME_AXES)[face], -1) * \
+        jnp.asarray(_FRAME_SIGNS, q.dtype)[face]
+    z = frame[:, 2]
+    safe = jnp.where(z > 0, z, 1.0)
+    ok = jnp.ones(z.shape, bool)
+    tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp)
+    return (face * GRID + tile(frame[:, 1])) * GRID + tile(frame[:, 0])
+
+
+def _fast_boxes(dirs, margin, xp):
+    """Triangles whose corners all lie well inside one cube face's frustum (the common
+    case): that face, the tile box of the corners' projections (the frustum is a convex cone,
+    so the whole triangle projects inside it) and whether the triangle is such a one."""
+    shrink = 1.0 - SLACK - 4.0 * margin
+    pad = SLACK + 4.0 * margin
+    face = _major_face(dirs[:, 0], xp)  # (F,)
+    idx = xp.asarray(_FRAME_AXES)[face][:, None, :] + xp.zeros(dirs.shape, np.int32)
+    frame = xp.take_along_axis(dirs, idx, -1) * xp.asarray(_FRAME_SIGNS, dirs.dtype)[face][:, None, :]
+    x, y, z = frame[..., 0], frame[..., 1], frame[..., 2]
+    fast = xp.all((z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z), -1)
+    safe = xp.where(fast[:, None], z, 1.0)
+    u, v = x / safe, y / safe
+    box = (_tile(u.min(-1) - pad, fast, xp), _tile(u.max(-1) + pad, fast, xp),
+           _tile(v.min(-1) - pad, fast, xp), _tile(v.max(-1) + pad, fast, xp))
+    return face, box, fast
+
+
+def distance_bounds(dirs, soft: bool, xp=jnp):
+    """A lower bound of the distance from the light to each triangle (corners `dirs` from the
+    light), or for soft visibility to its plane: a triangle farther than d - bias cannot
+    shade a point at distance d."""
+    a, b, c = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+    normal = xp.cross(b - a, c - a)
+    length = xp.sqrt(xp.sum(normal * normal, -1))
+    plane = xp.abs(xp.sum(normal * a, -1)) / xp.where(length > 0, length, 1.0)
+    if soft:
+        return plane
+    corner = xp.min(xp.sqrt(xp.sum(dirs * dirs, -1)), -1)
+    edge = xp.sqrt(xp.max(xp.stack([xp.sum((b - a) ** 2, -1), xp.sum((c - b) ** 2, -1),
+                                    xp.sum((a - c) ** 2, -1)], -1), -1))
+    return xp.maximum(plane, corner - edge)
+
+
+def pair_count(tx0, tx1, ty0, ty1, ok, xp=jnp):
+    return xp.where(ok, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0)
+
+
+def soft_margin(width):
+    """The angular margin (radians, >= the chord) within which a coverage exceeds 1e-4."""
+    chord = (width * COVERAGE_LOGIT) ** 0.5
+    return 2.0 * np.arcsin(np.minimum(chord / 2.0, 1.0)) if isinstance(chord, float) else \
+        2.0 * jnp.arcsin(jnp.minimum(chord / 2.0, 1.0))
+
+
+def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
+    """The (tile, triangle) pairs and the wide triangles (not inside one cube face) that the
+    lights of a concrete scene need, the largest over its lights (NumPy float64)."""
+    soft = scene.raster.mode == "soft"
+    margin = soft_margin(float(scene.shadows.width)) if soft else 0.0
+    pairs = wide = 0
+    for light in scene.lights:
+        dirs = vertices[faces] - np.asarray(light.position, np.float64)
+        _, box, fast = _fast_boxes(dirs, margin, np)
+        general = face_boxes(dirs[~fast], margin, np)
+        total = int(pair_count(*box, fast, xp=np).sum()) + int(pair_count(*general, xp=np).sum())
+        pairs, wide = max(pairs, total), max(wide, int(np.sum(~fast)))
+    return pairs, wide
+
+
+class Bins(eqx.Module):
+    """Triangles binned around one light: per tile its run in the sorted pairs, nearest
+    first: the `face` of each pair and its `bound` (ascending in each run)."""
+    start: Array  # (tiles + 1,)
+    count: Array  # (tiles + 1,)
+    face: Array  # (pairs,)
+    bound: Array  # (pairs,) a lower bound of the distance from the light to the face
+    needed: Array  # () pairs needed
+    wide_needed: Array  # () triangles of the general path
+
+
+def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
+              soft: bool) -> Bins:
+    """Sorted (tile, triangle) pairs of the triangles (corners `dirs` from the light)."""
+    num_faces = dirs.shape[0]
+    # nearest first, by a bound rounded down to 1 / 2^16 of the largest (still a lower bound,
+    # and ascending in rank): one sort of packed int32 keys, not an argsort of floats
+    bound = distance_bounds(dirs, soft)
+    top = jnp.maximum(jnp.max(bound), 1e-30)
+    level = jnp.clip(jnp.floor(bound / top * BOUND_LEVELS), 0, BOUND_LEVELS).astype(jnp.int32)
+    level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
+                               num_faces - 1)
+    dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
+    cube, box, fast = _fast_boxes(dirs, margin, jnp)
+    wide_needed = jnp.sum(~fast)
+    (wide,) = jnp.nonzero(~fast, size=wide_capacity, fill_value=0)
+    general = face_boxes(dirs[wide], margin)  # (6, wide_capacity) each
+    in_use = jnp.arange(wide_capacity) < wide_needed
+    tx0, tx1, ty0, ty1 = (jnp.concatenate([f, g.reshape(-1)]) for f, g in zip(box, general))
+    ok = jnp.concatenate([fast, (general[4] & in_use[None]).reshape(-1)])
+    item_cube = jnp.concatenate([cube, jnp.repeat(jnp.arange(6, dtype=jnp.int32),
+                                                  wide_capacity)])
+    item_rank = jnp.concatenate([jnp.arange(num_faces, dtype=jnp.int32),
+                                 jnp.tile(wide.astype(jnp.int32), 6)])
+    span = tx1 - tx0 + 1
+    count = pair_count(tx0, tx1, ty0, ty1, ok)
+    ends = jnp.cumsum(count)
+    total = ends[-1]
+    num_tiles = 6 * GRID * GRID
+    q = jnp.arange(capacity, dtype=jnp.int32)
+    # the item of each pair slot: searchsorted(ends, q, "right") as a cumulative histogram
+    hist = jnp.zeros(capacity + 1, jnp.int32).at[jnp.minimum(ends, capacity)].add(1)
+    item = jnp.minimum(jnp.cumsum(hist[:-1]), ends.shape[0] - 1).astype(jnp.int32)
+    local = q - (ends[item] - count[item])
+    tile = ((item_cube[item] * GRID + ty0[item] + local // span[item]) * GRID
+            + tx0[item] + local % span[item])
+    tile = jnp.where(q < total, tile, num_tiles).astype(jnp.int32)
+    # a tile is on one cube face and a triangle is there once: (tile, rank) pairs are unique
+    tile, rank = _sort_pairs(tile, item_rank[item], num_tiles, num_faces - 1)
+    # pairs per tile from the boxes (a 2-D difference array per cube face: four scatters of
+    # the items instead of one of the pairs), and where each tile's run starts
+    diff = jnp.zeros((6, GRID + 1, GRID + 1), jnp.int32)
+    one = ok.astype(jnp.int32)
+    for ty, tx, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1),
+                         (ty1 + 1, tx1 + 1, 1)):
+        diff = diff.at[item_cube, ty, tx].add(sign * one)
+    needed = jnp.cumsum(jnp.cumsum(diff, 1), 2)[:, :GRID, :GRID].reshape(-1)
+    needed = jnp.concatenate([needed, jnp.zeros((1,), jnp.int32)])
+    start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
+    return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
+                needed=total, wide_needed=wide_needed)
