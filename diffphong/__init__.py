@@ -6,7 +6,8 @@ Importing it loads neither of them, and changes nothing process-wide.
 
 - Scenes: `load_scene`, `save_scene`, `scene_from_dict`, `scene_to_dict`, the pytrees
   `Scene`, `Camera`, `Light`, `Material`, `Mesh`, `SceneObject`, `Raster`,
-  `Attenuation`, `Shadows`.
+  `Attenuation`, `Shadows`; material values that vary over a surface, `Texture` and
+  `VertexColors` (`textures`: `sample`, the bilinear lookup).
 - Size classes (`sizes`): meshes are data, padded to eighth-octave size classes; one program
   per class. `pad_scene`, `stack_scenes` (scenes of different meshes -> one batched Scene for
   `jax.vmap`), `mesh_classes`, `size_class`.
@@ -41,6 +42,7 @@ from .scene import (FREE_NAMES, Attenuation, Camera, Light, Material, Mesh, Rast
                     scene_to_dict)
 from .shading import Geometry, phong, scene_geometry
 from .sizes import mesh_classes, pad_scene, size_class, stack_scenes
+from .textures import Texture, VertexColors
 
 __all__ = [
     "Attenuation", "Camera", "Capacities", "DiffphongError", "FREE_NAMES", "Fragments", "Geometry",
@@ -51,6 +53,7 @@ __all__ = [
     "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize",
     "save_scene", "scene_from_dict", "scene_geometry", "scene_to_dict", "shade_and_blend",
     "Shadows", "reserve_shadow_capacities", "shadow_visibility",
-    "shade_fragments", "size_class", "stack_scenes", "view_direction", "write_image",
+    "shade_fragments", "size_class", "stack_scenes", "Texture", "VertexColors",
+    "view_direction", "write_image",
 ]
 __version__ = "0.1.0"

@@ -54,10 +54,11 @@ def _extension(path: str | os.PathLike) -> str:
     return extension
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
+def read_image(path: str | os.PathLike, decode_srgb: bool = True) -> np.ndarray:
     """Read an image file as linear RGB, a float32 array of shape (H, W, 3).
 
-    Grey images are expanded to three channels and an alpha channel is dropped.
+    `decode_srgb=False` returns PNG and JPEG values as stored (in [0, 1]), for maps that are
+    not colours (a shininess texture). Grey images are expanded to three channels and an alpha channel is dropped.
     Raises ``DiffphongError`` naming the file if it is missing, unreadable, of an unknown
     format or has a channel layout other than grey, grey+alpha, RGB or RGBA.
     """
@@ -84,7 +85,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     finally:
         image_input.close()
     rgb = _to_rgb(name, np.asarray(pixels, dtype=np.float32), spec.alpha_channel)
-    if extension in SRGB_EXTENSIONS:
+    if decode_srgb and extension in SRGB_EXTENSIONS:
         rgb = srgb_decode(rgb)
     return np.ascontiguousarray(rgb, dtype=np.float32)
 

@@ -1,12 +1,16 @@
 """Loading and saving triangle meshes.
 
-OBJ is read by a small parser of this module's own (``v``, ``vn`` and ``f`` records; the
-rest is ignored), because trimesh's OBJ loader either merges vertices that the file gives
+OBJ is read by a small parser of this module's own (``v``, ``vt``, ``vn`` and ``f`` records;
+the rest is ignored), because trimesh's OBJ loader either merges vertices that the file gives
 different normals (``maintain_order=True``) or drops the file's normals when it joins the
 file's parts (``force="mesh"``). PLY and every other format trimesh knows are read through
 ``trimesh.load_scene`` with ``process=False``, so vertices keep the file's order.
 
 Normals are returned only where the file has them; the renderer computes the others.
+Texture coordinates come per face corner (OBJ ``vt`` through ``f v/vt[/vn]``, PLY per-vertex
+``u v``, ``s t`` or ``texture_u texture_v``), vertex colours from PLY ``red green blue``
+(8-bit values decoded from sRGB, floats as they are): SCENE_FORMAT.md, "Textures and vertex
+colours".
 """
 
 from __future__ import annotations
@@ -31,13 +35,16 @@ class MeshData:
 
     vertices: float64 (V, 3). faces: int32 (F, 3), counter-clockwise seen from the front.
     normals: float64 (V, 3) as written in the file (not renormalized), or None where the
-    file has none. path: the file it came from.
+    file has none. path: the file it came from. uv: float64 (F, 3, 2) texture coordinates
+    per face corner, or None. colors: float64 (V, 3) linear vertex colours, or None.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     normals: np.ndarray | None
     path: str
+    uv: np.ndarray | None = None
+    colors: np.ndarray | None = None
 
 
 def load_mesh(path: str | os.PathLike) -> MeshData:
@@ -56,16 +63,18 @@ def load_mesh(path: str | os.PathLike) -> MeshData:
     if not os.path.isfile(name):
         raise DiffphongError(f"{name}: mesh file does not exist")
     if os.path.splitext(name)[1].lower() == ".obj":
-        vertices, faces, normals = _read_obj(name)
+        vertices, faces, normals, uv = _read_obj(name)
+        colors = None
     else:
-        vertices, faces, normals = _read_with_trimesh(name)
-    return _validated(name, vertices, faces, normals)
+        vertices, faces, normals, uv, colors = _read_with_trimesh(name)
+    return _validated(name, vertices, faces, normals, uv, colors)
 
 
 # ---------------------------------------------------------------------------------- OBJ
 
 
-def _read_obj(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _read_obj(name: str):
+    """(vertices, faces, normals or None, per-corner uv or None) of an OBJ file."""
     try:
         with open(name, encoding="utf-8", errors="replace") as handle:
             lines = handle.read().splitlines()
@@ -73,7 +82,9 @@ def _read_obj(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         raise DiffphongError(f"{name}: cannot read mesh file: {error.strerror}") from error
     positions: list[list[float]] = []
     file_normals: list[list[float]] = []
+    texcoords: list[list[float]] = []
     corners: list[tuple[int, int]] = []  # (position index, normal index or -1), 3 per face
+    corner_uv: list[int] = []  # texture coordinate index or -1, per corner
     for number, line in enumerate(lines, start=1):
         words = line.split("#", 1)[0].split()
         if not words:
@@ -81,14 +92,19 @@ def _read_obj(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         if words[0] in ("v", "vn"):
             target = positions if words[0] == "v" else file_normals
             target.append(_obj_numbers(name, number, words))
+        elif words[0] == "vt":
+            texcoords.append(_obj_numbers(name, number, words, 2))
         elif words[0] == "f":
-            refs = [_obj_ref(name, number, w, len(positions), len(file_normals)) for w in words[1:]]
+            refs = [_obj_ref(name, number, w, len(positions), len(texcoords), len(file_normals))
+                    for w in words[1:]]
             if len(refs) < 3:
                 raise DiffphongError(
                     f"{name}: line {number}: face has {len(refs)} vertices; at least 3 are needed"
                 )
             for k in range(1, len(refs) - 1):  # fan the polygon around its first vertex
-                corners.extend((refs[0], refs[k], refs[k + 1]))
+                for ref in (refs[0], refs[k], refs[k + 1]):
+                    corners.append((ref[0], ref[2]))
+                    corner_uv.append(ref[1])
     if not corners:
         raise DiffphongError(f"{name}: mesh has no faces ('f' records)")
     with_normal = sum(n >= 0 for _, n in corners)
@@ -98,33 +114,56 @@ def _read_obj(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
             "normal index; ignoring the file's normals and computing them all",
             stacklevel=3,
         )
+    uv = _corner_uv(name, texcoords, corner_uv)
     if with_normal < len(corners):
         faces = np.array([p for p, _ in corners], dtype=np.int64).reshape(-1, 3)
-        return np.array(positions, dtype=np.float64).reshape(-1, 3), faces, None
-    return _split_by_normal(positions, file_normals, corners)
+        return np.array(positions, dtype=np.float64).reshape(-1, 3), faces, None, uv
+    return _split_by_normal(positions, file_normals, corners) + (uv,)
 
 
-def _obj_numbers(name: str, number: int, words: list[str]) -> list[float]:
-    if len(words) < 4:
+def _corner_uv(name: str, texcoords, corner_uv) -> np.ndarray | None:
+    """(F, 3, 2) texture coordinates per face corner; None where no corner has one."""
+    with_uv = sum(t >= 0 for t in corner_uv)
+    if with_uv == 0:
+        return None
+    if with_uv < len(corner_uv):
+        warnings.warn(
+            f"{name}: {len(corner_uv) - with_uv} of {len(corner_uv)} face corners have no "
+            "texture coordinate index; ignoring the file's texture coordinates",
+            stacklevel=4,
+        )
+        return None
+    return np.array(texcoords, dtype=np.float64).reshape(-1, 2)[np.array(corner_uv)].reshape(-1, 3, 2)
+
+
+def _obj_numbers(name: str, number: int, words: list[str], count: int = 3) -> list[float]:
+    if len(words) < count + 1:
         raise DiffphongError(
-            f"{name}: line {number}: '{words[0]}' has {len(words) - 1} numbers; 3 are needed"
+            f"{name}: line {number}: '{words[0]}' has {len(words) - 1} numbers; {count} are "
+            "needed"
         )
     try:
-        return [float(w) for w in words[1:4]]
+        return [float(w) for w in words[1:count + 1]]
     except ValueError as error:
         raise DiffphongError(f"{name}: line {number}: '{words[0]}': {error}") from error
 
 
-def _obj_ref(name: str, number: int, word: str, n_positions: int, n_normals: int):
-    """'v', 'v/vt', 'v//vn' or 'v/vt/vn' to zero-based (position, normal or -1)."""
+def _obj_ref(name: str, number: int, word: str, n_positions: int, n_texcoords: int,
+             n_normals: int):
+    """'v', 'v/vt', 'v//vn' or 'v/vt/vn' to zero-based (position, texcoord or -1, normal or
+    -1)."""
     parts = word.split("/")
     position = _obj_index(name, number, parts[0], n_positions, "vertex")
+    texcoord = normal = -1
+    if len(parts) >= 2 and parts[1]:
+        texcoord = _obj_index(name, number, parts[1], n_texcoords, "texture coordinate")
     if len(parts) >= 3 and parts[2]:
-        return position, _obj_index(name, number, parts[2], n_normals, "normal")
-    return position, -1
+        normal = _obj_index(name, number, parts[2], n_normals, "normal")
+    return position, texcoord, normal
 
 
-_PLURAL = {"vertex": "vertices", "normal": "normals"}
+_PLURAL = {"vertex": "vertices", "normal": "normals",
+           "texture coordinate": "texture coordinates (vt)"}
 
 
 def _obj_index(name: str, number: int, text: str, count: int, what: str) -> int:
@@ -167,7 +206,9 @@ def _split_by_normal(positions, file_normals, corners):
 # ------------------------------------------------------------------------------ trimesh
 
 
-def _read_with_trimesh(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _read_with_trimesh(name: str):
+    """(vertices, faces, normals, per-corner uv, colours) of a file trimesh reads; uv and
+    colours (None where absent) from a PLY's vertex properties."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -203,13 +244,56 @@ def _read_with_trimesh(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | 
             stacklevel=3,
         )
     merged_normals = np.concatenate(normals) if all(has_normals) else None
-    return np.concatenate(vertices), np.concatenate(faces), merged_normals
+    faces = np.concatenate(faces)
+    uv = colors = None
+    if len(parts) == 1 and os.path.splitext(name)[1].lower() == ".ply":
+        uv, colors = _ply_vertex_attributes(name, parts[0][1], faces)
+    return np.concatenate(vertices), faces, merged_normals, uv, colors
+
+
+#: PLY vertex properties that hold texture coordinates, in the order they are looked for
+PLY_UV_NAMES = (("u", "v"), ("s", "t"), ("texture_u", "texture_v"))
+
+
+def _ply_vertex_attributes(name: str, geometry, faces):
+    """Per-corner uv (F, 3, 2) and linear colours (V, 3) from a PLY's vertex properties, read
+    from the raw elements trimesh keeps (its own visuals turn colours into 8-bit values)."""
+    from .images import srgb_decode
+
+    raw = geometry.metadata.get("_ply_raw", {}).get("vertex")
+    if raw is None:
+        return None, None
+    data, properties = raw["data"], raw["properties"]
+
+    def column(key):
+        values = data[key] if isinstance(data, dict) else data[key]
+        return np.asarray(values).reshape(-1)
+
+    uv = None
+    for u_name, v_name in PLY_UV_NAMES:
+        if u_name in properties and v_name in properties:
+            per_vertex = np.stack([column(u_name), column(v_name)], -1).astype(np.float64)
+            if not np.isfinite(per_vertex).all():
+                raise DiffphongError(f"{name}: texture coordinates ({u_name} {v_name}) are not "
+                                     "all finite")
+            uv = per_vertex[faces]
+            break
+    colors = None
+    if all(key in properties for key in ("red", "green", "blue")):
+        stacked = np.stack([column(key) for key in ("red", "green", "blue")], -1)
+        if np.issubdtype(stacked.dtype, np.integer):
+            colors = srgb_decode(stacked.astype(np.float64) / 255.0)
+        else:
+            colors = stacked.astype(np.float64)
+            if not (np.isfinite(colors).all() and (colors >= 0).all()):
+                raise DiffphongError(f"{name}: vertex colours must be finite and >= 0")
+    return uv, colors
 
 
 # --------------------------------------------------------------------------- validation
 
 
-def _validated(name, vertices, faces, normals) -> MeshData:
+def _validated(name, vertices, faces, normals, uv=None, colors=None) -> MeshData:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(faces) == 0:
@@ -239,8 +323,11 @@ def _validated(name, vertices, faces, normals) -> MeshData:
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         _check_normals(name, normals)
+    if uv is not None and not np.isfinite(uv).all():
+        raise DiffphongError(f"{name}: texture coordinates (vt) are not all finite")
     _warn_degenerate(name, vertices, faces)
-    return MeshData(vertices=vertices, faces=faces.astype(np.int32), normals=normals, path=name)
+    return MeshData(vertices=vertices, faces=faces.astype(np.int32), normals=normals, path=name,
+                    uv=uv, colors=colors)
 
 
 def _check_normals(name: str, normals: np.ndarray) -> None:
@@ -273,10 +360,11 @@ def _warn_degenerate(name: str, vertices: np.ndarray, faces: np.ndarray) -> None
 # ------------------------------------------------------------------------------ saving
 
 
-def save_obj(path: str | os.PathLike, vertices, faces, normals=None) -> None:
+def save_obj(path: str | os.PathLike, vertices, faces, normals=None, uv=None) -> None:
     """Write a triangle mesh as OBJ, atomically; floats written so that they read back exactly.
 
-    vertices: (V, 3), faces: (F, 3) zero-based indices, normals: (V, 3) or None.
+    vertices: (V, 3), faces: (F, 3) zero-based indices, normals: (V, 3) or None, uv: texture
+    coordinates per face corner (F, 3, 2) or None (written as one ``vt`` per corner).
     """
     name = os.fspath(path)
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -298,16 +386,27 @@ def save_obj(path: str | os.PathLike, vertices, faces, normals=None) -> None:
             raise DiffphongError(
                 f"{name}: {what} contain NaN or infinite values; all must be finite"
             )
+    if normals is not None and np.shape(normals) != vertices.shape:
+        raise DiffphongError(
+            f"{name}: normals have shape {np.shape(normals)}; {vertices.shape} (one per vertex) "
+            "is needed"
+        )
     lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in vertices.tolist()]
-    if normals is None:
+    if uv is not None:
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.shape != (len(faces), 3, 2) or not np.isfinite(uv).all():
+            raise DiffphongError(f"{name}: uv has shape {uv.shape}; finite (F, 3, 2) values, "
+                                 "one pair per face corner, are needed")
+        lines += [f"vt {s!r} {t!r}" for s, t in uv.reshape(-1, 2).tolist()]
+        vn = (lambda a: f"/{a}") if normals is not None else (lambda a: "")
+        if normals is not None:
+            lines += [f"vn {x!r} {y!r} {z!r}" for x, y, z in np.asarray(normals).tolist()]
+        lines += ["f " + " ".join(f"{a}/{3 * i + k + 1}{vn(a)}" for k, a in enumerate(face))
+                  for i, face in enumerate((faces + 1).tolist())]
+    elif normals is None:
         lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces.tolist()]
     else:
         normals = np.asarray(normals, dtype=np.float64)
-        if normals.shape != vertices.shape:
-            raise DiffphongError(
-                f"{name}: normals have shape {normals.shape}; {vertices.shape} (one per vertex) "
-                "is needed"
-            )
         lines += [f"vn {x!r} {y!r} {z!r}" for x, y, z in normals.tolist()]
         lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in (faces + 1).tolist()]
     atomic_write_text(name, "\n".join(lines) + "\n")

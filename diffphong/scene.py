@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .errors import DiffphongError
+from .textures import TEXTURE_KEYS, Texture, VertexColors, material_value, texture_file_name
 from .validate import (ATTENUATION_KEYS, CAMERA_KEYS, EXTENSION_SECTIONS, IMAGE_KEYS, LIGHT_KEYS,
                        MATERIAL_KEYS, MAX_FACES_PER_PIXEL, MAX_IMAGE_SIDE, MAX_SUPERSAMPLING,
                        OBJECT_KEYS, RASTER_KEYS, SCENE_KEYS, SHADOW_KEYS, Fields,
@@ -58,12 +59,14 @@ def _float(x) -> Array:
 
 class Material(eqx.Module):
     """Phong material: `ambient`, `diffuse`, `specular` reflectances (linear RGB) and `shininess`.
+    Each is a constant, or a `diffphong.Texture` (texels as leaves), and each colour may be
+    `diffphong.VertexColors()` (the mesh's `colors`): `diffphong.textures`.
     `specular_model` picks the lobe ("phong": max(R.V, 0)^s, "blinn": max(N.H, 0)^s); it
     changes the code, so it is static, and the default compiles the lecture's lobe alone."""
-    ambient: Float[Array, "3"]
-    diffuse: Float[Array, "3"]
-    specular: Float[Array, "3"]
-    shininess: Float[Array, ""]
+    ambient: Float[Array, "3"] | Texture | VertexColors
+    diffuse: Float[Array, "3"] | Texture | VertexColors
+    specular: Float[Array, "3"] | Texture | VertexColors
+    shininess: Float[Array, ""] | Texture
     specular_model: str = eqx.field(static=True, default="phong")
 
 
@@ -89,11 +92,15 @@ class Mesh(eqx.Module):
     """Triangle mesh in world space. `normals` is None where the file has none (they are then
     computed from the vertices at render time, so they follow vertex gradients). `faces`
     holds int32 vertex indices, an array leaf (no gradient): a mesh of other connectivity
-    but the same size class is the same compiled program (`diffphong.sizes`)."""
+    but the same size class is the same compiled program (`diffphong.sizes`). `uv` holds
+    texture coordinates per face corner, `colors` linear vertex colours (None where the file
+    has none)."""
     vertices: Float[Array, "V 3"]
     normals: Float[Array, "V 3"] | None
     faces: Int[Array, "F 3"] = eqx.field(converter=_face_indices)
     path: MeshPath = eqx.field(static=True, default=MeshPath(""), converter=MeshPath)
+    uv: Float[Array, "F 3 2"] | None = None
+    colors: Float[Array, "V 3"] | None = None
 
     @property
     def num_faces(self) -> int:
@@ -375,21 +382,27 @@ def _object_from_dict(f: Fields, obj: dict, field: str, base: str) -> SceneObjec
     full = mesh_path if os.path.isabs(mesh_path) else os.path.join(base, mesh_path)
     mat = f.obj(obj.get("material", {}), f"{field}.material")
     f.known_keys(mat, f"{field}.material", MATERIAL_KEYS)
-    material = Material(
-        ambient=_float(f.triple(mat.get("ambient", 0.0), f"{field}.material.ambient", lo=0.0)),
-        diffuse=_float(f.triple(mat.get("diffuse", 0.0), f"{field}.material.diffuse", lo=0.0)),
-        specular=_float(f.triple(mat.get("specular", 0.0), f"{field}.material.specular", lo=0.0)),
-        shininess=_float(f.number(mat.get("shininess", 1.0), f"{field}.material.shininess",
-                                  lo=0.0, lo_open=True)),
-        specular_model=f.choice(mat.get("specular_model", "phong"),
-                                f"{field}.material.specular_model", SPECULAR_MODELS))
+    model = f.choice(mat.get("specular_model", "phong"), f"{field}.material.specular_model",
+                     SPECULAR_MODELS)
     try:
         data = load_mesh(full)
     except DiffphongError as exc:
         raise DiffphongError(f"{f.path}: {field}.mesh: {exc}") from None
+    defaults = {"ambient": 0.0, "diffuse": 0.0, "specular": 0.0, "shininess": 1.0}
+    values = {key: material_value(f, mat.get(key, default), f"{field}.material", key, base, data)
+              for key, default in defaults.items()}
+    material = Material(**{key: value if isinstance(value, (Texture, VertexColors))
+                           else _float(value) for key, value in values.items()},
+                        specular_model=model)
+    used = [v for v in values.values() if isinstance(v, (Texture, VertexColors))]
     mesh = Mesh(vertices=_float(data.vertices),
                 normals=None if data.normals is None else _float(data.normals),
-                faces=np.asarray(data.faces, np.int32), path=os.path.abspath(full))
+                faces=np.asarray(data.faces, np.int32), path=os.path.abspath(full),
+                uv=None if data.uv is None or not any(isinstance(v, Texture) for v in used)
+                else _float(data.uv),
+                colors=None if data.colors is None or not any(isinstance(v, VertexColors)
+                                                              for v in used)
+                else _float(data.colors))
     return SceneObject(mesh=mesh, material=material)
 
 
@@ -401,21 +414,36 @@ def _list(x) -> list[float] | float:
     return float(value) if value.ndim == 0 else [float(v) for v in value]
 
 
-def scene_to_dict(scene: Scene, folder: str | None = None) -> dict[str, Any]:
-    """The JSON form of `scene`; mesh paths are written relative to `folder` when given."""
+def _material_entry(value, path: str | None, folder: str | None):
+    """A material value's JSON: a number or triple, {"texture": path} or vertex colours."""
+    if isinstance(value, VertexColors):
+        return {"vertex_colors": True}
+    if isinstance(value, Texture):
+        path = path or value.path
+        if folder is not None and path:
+            path = os.path.relpath(path, os.path.abspath(folder))
+        return {"texture": path}
+    return _list(value)
+
+
+def scene_to_dict(scene: Scene, folder: str | None = None,
+                  texture_paths: dict | None = None) -> dict[str, Any]:
+    """The JSON form of `scene`; mesh paths are written relative to `folder` when given.
+    A texture is written as its file (`texture_paths[(object, key)]` where given)."""
+    texture_paths = texture_paths or {}
     cam = scene.camera
     camera = {"eye": _list(cam.eye), "target": _list(cam.target), "up": _list(cam.up),
               "projection": cam.projection, "fov_y_deg": _list(cam.fov_y_deg),
               "ortho_height": _list(cam.ortho_height), "near": _list(cam.near),
               "far": _list(cam.far)}
     objects = []
-    for obj in scene.objects:
+    for index, obj in enumerate(scene.objects):
         mesh_path = obj.mesh.path
         if folder is not None and mesh_path:
             mesh_path = os.path.relpath(mesh_path, os.path.abspath(folder))
         m = obj.material
-        material = {"ambient": _list(m.ambient), "diffuse": _list(m.diffuse),
-                    "specular": _list(m.specular), "shininess": _list(m.shininess)}
+        material = {key: _material_entry(getattr(m, key), texture_paths.get((index, key)),
+                                         folder) for key in TEXTURE_KEYS}
         if m.specular_model != "phong":  # the extensions' keys only where they are used
             material["specular_model"] = m.specular_model
         objects.append({"mesh": mesh_path, "material": material})
@@ -448,11 +476,21 @@ def scene_to_dict(scene: Scene, folder: str | None = None) -> dict[str, Any]:
 
 
 def save_scene(scene: Scene, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> None:
-    """Writes `scene` as a scene file (atomically); `extra` adds top-level sections (e.g. "fit")."""
+    """Writes `scene` as a scene file (atomically); `extra` adds top-level sections (e.g. "fit").
+    Its textures are written beside it as linear EXR files (`<stem>.objects<i>.<key>.exr`),
+    so that fitted texels are kept exactly as they are."""
     from .atomic import atomic_write_json
+    from .textures import write_texture
 
     path = os.fspath(path)
-    data = scene_to_dict(scene, os.path.dirname(os.path.abspath(path)))
+    texture_paths = {}
+    for index, obj in enumerate(scene.objects):
+        for key in TEXTURE_KEYS:
+            value = getattr(obj.material, key)
+            if isinstance(value, Texture):
+                texture_paths[(index, key)] = texture_file_name(path, index, key)
+                write_texture(texture_paths[(index, key)], value)
+    data = scene_to_dict(scene, os.path.dirname(os.path.abspath(path)), texture_paths)
     if extra:
         data.update(extra)
     atomic_write_json(path, data)

@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import shadows
+from .textures import TEXTURE_KEYS, Texture, VertexColors, is_varying, sample
 from .camera import view_direction
 from .numerics import safe_norm, safe_normalize, safe_pow
 from .raster import Fragments
@@ -34,6 +35,14 @@ class Geometry(eqx.Module):
     faces: Int[Array, "F 3"]
     face_object: Int[Array, " F"]
     vertex_object: Int[Array, " V"]
+    uv: Float[Array, "F 3 2"] | None = None
+    colors: Float[Array, "V 3"] | None = None
+
+
+def _uses(scene: Scene, kind) -> bool:
+    """Whether some material of the scene has a value of `kind` (Texture, VertexColors)."""
+    return any(isinstance(getattr(o.material, key), kind)
+               for o in scene.objects for key in TEXTURE_KEYS)
 
 
 def face_normals_unnormalized(vertices: Array, faces: Array) -> Array:
@@ -49,10 +58,17 @@ def computed_vertex_normals(vertices: Array, faces: Array) -> Array:
 
 
 def scene_geometry(scene: Scene) -> Geometry:
-    verts, normals, faces, face_obj, vert_obj = [], [], [], [], []
+    verts, normals, faces, face_obj, vert_obj, uvs, colors = [], [], [], [], [], [], []
+    textured, coloured = _uses(scene, Texture), _uses(scene, VertexColors)
     offset = 0
     for i, obj in enumerate(scene.objects):
         mesh = obj.mesh
+        if textured:  # objects without texture coordinates never sample a texture
+            uvs.append(mesh.uv if mesh.uv is not None else
+                       jnp.zeros(mesh.faces.shape[:-1] + (3, 2), mesh.vertices.dtype))
+        if coloured:
+            colors.append(mesh.colors if mesh.colors is not None else
+                          jnp.zeros_like(mesh.vertices))
         f = jnp.asarray(mesh.faces, jnp.int32)
         n = mesh.normals if mesh.normals is not None else computed_vertex_normals(mesh.vertices, f)
         verts.append(mesh.vertices)
@@ -63,12 +79,20 @@ def scene_geometry(scene: Scene) -> Geometry:
         offset += mesh.vertices.shape[0]
     return Geometry(vertices=jnp.concatenate(verts), vertex_normals=jnp.concatenate(normals),
                     faces=jnp.concatenate(faces), face_object=jnp.asarray(np.concatenate(face_obj)),
-                    vertex_object=jnp.asarray(np.concatenate(vert_obj)))
+                    vertex_object=jnp.asarray(np.concatenate(vert_obj)),
+                    uv=jnp.concatenate(uvs) if textured else None,
+                    colors=jnp.concatenate(colors) if coloured else None)
 
 
-def _material_arrays(scene: Scene, object_index: Array):
-    """Per-point ambient, diffuse, specular (..., 3) and shininess (...) of the given objects."""
+def _material_arrays(scene: Scene, object_index: Array, uv: Array | None = None,
+                     colors: Array | None = None):
+    """Per-point ambient, diffuse, specular (..., 3) and shininess (...) of the given objects,
+    textures sampled at the points' texture coordinates `uv` (..., 2) and vertex colours
+    taken from the points' `colors` (..., 3)."""
     mats = [o.material for o in scene.objects]
+    if any(is_varying(getattr(m, key)) for m in mats for key in TEXTURE_KEYS):
+        return tuple(_varying_values(mats, key, object_index, uv, colors)
+                     for key in TEXTURE_KEYS)
     if len(mats) == 1:
         m = mats[0]
         shape = object_index.shape
@@ -76,6 +100,27 @@ def _material_arrays(scene: Scene, object_index: Array):
                 jnp.broadcast_to(m.specular, shape + (3,)), jnp.broadcast_to(m.shininess, shape))
     stack = lambda name: jnp.stack([getattr(m, name) for m in mats])[object_index]
     return stack("ambient"), stack("diffuse"), stack("specular"), stack("shininess")
+
+
+def _varying_values(mats, key: str, object_index: Array, uv, colors) -> Array:
+    """One material key at every point: each object's constant, texture lookup or vertex
+    colour, chosen by the point's object."""
+    shape = object_index.shape + (() if key == "shininess" else (3,))
+
+    def value(m):
+        v = getattr(m, key)
+        if isinstance(v, Texture):
+            looked_up = sample(v.texels, uv)
+            return looked_up[..., 0] if key == "shininess" else looked_up
+        if isinstance(v, VertexColors):
+            return colors
+        return jnp.broadcast_to(v, shape)
+
+    out = value(mats[0])
+    for index, m in enumerate(mats[1:], start=1):
+        mask = object_index == index
+        out = jnp.where(mask if key == "shininess" else mask[..., None], value(m), out)
+    return out
 
 
 def _specular_base(scene: Scene, normals: Array, l_dir: Array, n_dot_l: Array,
@@ -107,10 +152,13 @@ def _attenuated(scene: Scene, term: Array, d: Array) -> Array:
 
 
 def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_index: Array,
-          visibility: list[Array] | None = None) -> Array:
+          visibility: list[Array] | None = None, uv: Array | None = None,
+          colors: Array | None = None) -> Array:
     """The attenuated Phong model of SCENE_FORMAT.md at points (..., 3) with unit normals and V.
-    `visibility`: per light, (..., 1) factors of its diffuse and specular terms (shadows)."""
-    ambient, diffuse, specular, shininess = _material_arrays(scene, object_index)
+    `visibility`: per light, (..., 1) factors of its diffuse and specular terms (shadows);
+    `uv` (..., 2) and `colors` (..., 3): the points' texture coordinates and vertex colours,
+    where the scene's materials use them."""
+    ambient, diffuse, specular, shininess = _material_arrays(scene, object_index, uv, colors)
     colour = scene.ambient_light * ambient
     for index, light in enumerate(scene.lights):
         to_light = light.position - points
@@ -129,7 +177,8 @@ def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_
 
 
 def _shaded(scene: Scene, geometry: Geometry, points: Array, normals: Array, object_index: Array,
-            valid: Array | None, needs: list) -> Array:
+            valid: Array | None, needs: list, uv: Array | None = None,
+            colors: Array | None = None) -> Array:
     """`phong` at the points, with each light's visibility where the scene has shadows (the
     shadow binning's needs appended to `needs`)."""
     visibility = None
@@ -139,7 +188,7 @@ def _shaded(scene: Scene, geometry: Geometry, points: Array, normals: Array, obj
         visibility, need = shadows.visibilities(scene, geometry, points, valid)
         needs.append(need)
     return phong(scene, points, normals, view_direction(scene.camera, points), object_index,
-                 visibility)
+                 visibility, uv, colors)
 
 
 def shade_with_needs(scene: Scene, geometry: Geometry, fragments: Fragments):
@@ -149,21 +198,31 @@ def shade_with_needs(scene: Scene, geometry: Geometry, fragments: Fragments):
     obj = geometry.face_object[fragments.face]
     b = fragments.bary[..., None]
     needs = []
-    if scene.shading == "phong":
+    uv, vc = geometry.uv, geometry.colors
+    if scene.shading == "phong":  # the material per pixel, perspective-correct (bary: world)
         p = jnp.sum(b * geometry.vertices[corners], -2)
         n = safe_normalize(jnp.sum(b * geometry.vertex_normals[corners], -2))
-        colours = _shaded(scene, geometry, p, n, obj, fragments.valid, needs)
+        colours = _shaded(scene, geometry, p, n, obj, fragments.valid, needs,
+                          None if uv is None else jnp.sum(b * uv[fragments.face], -2),
+                          None if vc is None else jnp.sum(b * vc[corners], -2))
+    elif scene.shading == "gouraud" and uv is not None:  # at each face corner: its own uv
+        f = geometry.faces
+        cc = _shaded(scene, geometry, geometry.vertices[f], geometry.vertex_normals[f],
+                     jnp.broadcast_to(geometry.face_object[:, None], f.shape), None, needs,
+                     uv, None if vc is None else vc[f])
+        colours = jnp.sum(b * cc[fragments.face], -2)
     elif scene.shading == "gouraud":
         v = geometry.vertices
-        vc = _shaded(scene, geometry, v, geometry.vertex_normals, geometry.vertex_object,
-                     None, needs)
-        colours = jnp.sum(b * vc[corners], -2)
-    else:
+        vcol = _shaded(scene, geometry, v, geometry.vertex_normals, geometry.vertex_object,
+                       None, needs, None, vc)
+        colours = jnp.sum(b * vcol[corners], -2)
+    else:  # at the centroid, with the mean of the corners' coordinates and colours
         v = geometry.vertices[geometry.faces]
         centroid = jnp.mean(v, axis=1)
         normal = safe_normalize(face_normals_unnormalized(geometry.vertices, geometry.faces))
         fc = _shaded(scene, geometry, centroid, normal, geometry.face_object,
-                     None, needs)
+                     None, needs, None if uv is None else jnp.mean(uv, axis=1),
+                     None if vc is None else jnp.mean(vc[geometry.faces], axis=1))
         colours = fc[fragments.face]
     return colours, (needs[0] if needs else None)
 

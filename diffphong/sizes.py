@@ -66,13 +66,15 @@ def mesh_classes(scene: Scene) -> tuple[tuple[int, int], ...]:
                   size_class(o.mesh.faces.shape[-2], MIN_FACES)) for o in scene.objects)
 
 
-def _pad_rows(x, rows: int, mode: str):
-    extra = rows - x.shape[-2]
+def _pad_rows(x, rows: int, mode: str, axis: int = -2):
+    """`x` padded along `axis` (rows: -2; the faces of per-corner (F, 3, 2) uv: -3)."""
+    extra = rows - x.shape[axis]
     if extra == 0:
         return x
     if extra < 0:
-        raise DiffphongError(f"a mesh of {x.shape[-2]} rows cannot be padded to {rows}")
-    widths = [(0, 0)] * (x.ndim - 2) + [(0, extra), (0, 0)]
+        raise DiffphongError(f"a mesh of {x.shape[axis]} rows cannot be padded to {rows}")
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, extra)
     if isinstance(x, jax.core.Tracer):  # under grad, jit or vmap: differentiable padding
         return jnp.pad(x, widths, mode=mode)
     # concrete: padded on the host, so that a mesh of a new size compiles no padding kernel
@@ -86,10 +88,11 @@ def _immutable(x) -> bool:
 
 def pad_mesh(mesh: Mesh, vertices: int, faces: int) -> Mesh:
     """`mesh` with `vertices` vertices and `faces` faces (both at least its own counts): the
-    padding is degenerate faces (0, 0, 0), copies of the last vertex and zero file normals.
+    padding is degenerate faces (0, 0, 0), copies of the last vertex (and of its colour),
+    zero file normals and zero texture coordinates.
     A concrete mesh's padded copy is kept (`caches.PADDED`, by the identity of its arrays,
     which cannot change), so that rendering it again pads and transfers nothing."""
-    parts = (mesh.vertices, mesh.normals, mesh.faces)
+    parts = (mesh.vertices, mesh.normals, mesh.faces, mesh.uv, mesh.colors)
     key = None
     if all(_immutable(x) for x in parts):
         key = tuple(id(x) for x in parts) + (vertices, faces)
@@ -100,10 +103,12 @@ def pad_mesh(mesh: Mesh, vertices: int, faces: int) -> Mesh:
     v = _pad_rows(mesh.vertices, vertices, "edge")
     n = None if mesh.normals is None else _pad_rows(mesh.normals, vertices, "constant")
     f = _pad_rows(mesh.faces, faces, "constant")
+    uv = None if mesh.uv is None else _pad_rows(mesh.uv, faces, "constant", axis=-3)
+    c = None if mesh.colors is None else _pad_rows(mesh.colors, vertices, "edge")
     if key is not None:  # device arrays once, so that canonicalize has nothing to convert
         v, f = jnp.asarray(v), jnp.asarray(f)
-        n = None if n is None else jnp.asarray(n)
-    padded = Mesh(vertices=v, normals=n, faces=f, path=mesh.path)
+        n, uv, c = (None if x is None else jnp.asarray(x) for x in (n, uv, c))
+    padded = Mesh(vertices=v, normals=n, faces=f, path=mesh.path, uv=uv, colors=c)
     if key is not None:
         if len(PADDED) >= PADDED_MAX:
             PADDED.pop(next(iter(PADDED)))
