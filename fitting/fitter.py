@@ -15,6 +15,7 @@ from diffphong import DiffphongError, Scene, caches
 from .objective import Problem, build_problem, cost
 from .params import apply, constrained, grouped, make_layout, to_theta
 from .result import FitResult, grouped_errors
+from .texels import fit_textures, has_free_textures
 from .solve import SOLVERS, SolverConfig, multistart_thetas, progress_sink, result_name, \
     solve_problem, solve_starts
 from .uncertainty import TOLERANCE, analyse, residuals_and_jacobian
@@ -141,6 +142,13 @@ def fit(scenes: Scene | Sequence[Scene], targets, free, *, solver: str = "lm", m
     start, t0 = time.perf_counter(), time.time()
     scenes, targets, sqrt_w = check_inputs(scenes, targets, masks, weights, solver, max_steps,
                                            multistart)
+    if has_free_textures(free, scenes):  # thousands of texels: their own structured solver
+        if solver != "lm" or multistart:
+            raise DiffphongError(f"solver: a fit of free textures uses its own Levenberg-"
+                                 f"Marquardt (fitting.texels); solver={solver!r} and "
+                                 f"multistart={multistart} are not available for it")
+        return fit_textures(scenes, targets, sqrt_w, free, max_steps=max_steps,
+                            progress=progress)
     layout = make_layout(free, scenes)
     problem = build_problem(scenes, targets, layout, sqrt_w)
     theta0 = to_theta(layout, scenes[0])

@@ -45,7 +45,8 @@ class View(eqx.Module):
         share of each pixel (its uncovered samples / s^2 times the background).
     With shadows, a "pixels" or "samples" view keeps each light's `visibility` (n, 1) of its
         points where the lights are fixed, and the `geometry` to recompute it where a light
-        moves.
+        moves. With textures or vertex colours it keeps its points' `uv` (n, 2) and
+        `colors` (n, 3) (perspective-correct interpolations of the corners').
     kind "image": `target`, `sqrt_weight` (H, W, 3), `geometry` and `fragments` (fixed).
     kind "raster": `target`, `sqrt_weight` (H, W, 3); the scene is rasterized every time.
     `background` (scalar) is the sum of squared weighted residuals of the pixels a "pixels"
@@ -64,6 +65,8 @@ class View(eqx.Module):
     sample_pixel: Array | None = None
     fill: Array | None = None
     visibility: tuple[Array, ...] | None = None
+    uv: Array | None = None
+    colors: Array | None = None
     kind: str = eqx.field(static=True, default="pixels")
     samples_per_pixel: int = eqx.field(static=True, default=1)
 
@@ -94,11 +97,11 @@ def _visibility(scene: Scene, view: View):
 def _view_residual(scene: Scene, view: View) -> Float[Array, " N"]:
     if view.kind == "pixels":
         colour = phong(scene, view.points, view.normals, view.view_dirs, view.object_index,
-                       _visibility(scene, view))
+                       _visibility(scene, view), view.uv, view.colors)
         return jnp.ravel((colour - view.target) * view.sqrt_weight)
     if view.kind == "samples":
         samples = phong(scene, view.points, view.normals, view.view_dirs, view.object_index,
-                        _visibility(scene, view))
+                        _visibility(scene, view), view.uv, view.colors)
         colour = jax.ops.segment_sum(samples, view.sample_pixel, view.target.shape[0],
                                      indices_are_sorted=True) / view.samples_per_pixel
         return jnp.ravel((colour + view.fill - view.target) * view.sqrt_weight)
@@ -201,16 +204,23 @@ _geometry = eqx.filter_jit(scene_geometry)
 
 @eqx.filter_jit
 def pixel_arrays(scene: Scene, fragments: Fragments):
-    """Per pixel of the image (first fragment): world point, unit normal, view direction and
-    object index: one compiled call per scene structure, instead of ~20 eager operations
-    (each compiled on first use, and dispatched one by one, for every problem)."""
+    """Per pixel of the image (first fragment): world point, unit normal, view direction,
+    object index and a dict of what textures need ("uv", "colors"; empty without them): one
+    compiled call per scene structure, instead of ~20 eager operations (each compiled on
+    first use, and dispatched one by one, for every problem)."""
     geometry = scene_geometry(scene)
     face = fragments.face[..., 0]
     bary = fragments.bary[..., 0, :][..., None]
     corners = geometry.faces[face]
     points = jnp.sum(bary * geometry.vertices[corners], -2)
     normals = safe_normalize(jnp.sum(bary * geometry.vertex_normals[corners], -2))
-    return points, normals, view_direction(scene.camera, points), geometry.face_object[face]
+    extras = {}
+    if geometry.uv is not None:
+        extras["uv"] = jnp.sum(bary * geometry.uv[face], -2)
+    if geometry.colors is not None:
+        extras["colors"] = jnp.sum(bary * geometry.colors[corners], -2)
+    return (points, normals, view_direction(scene.camera, points), geometry.face_object[face],
+            extras)
 
 
 def _gather(take, real, x, fill=0):
@@ -229,7 +239,8 @@ def pixel_views(arrays, target, sqrt_w, background, pixels: int | None = None):
     `background` (N, 3). Each problem's drawn pixels with weight, in row-major order, then
     `pixels` - count rows of zero weight (default: the largest count). Returns the stacked
     View and the counts."""
-    valid, points, normals, view_dirs, obj = (np.asarray(a) for a in arrays)
+    valid, points, normals, view_dirs, obj = (np.asarray(a) for a in arrays[:5])
+    extras = {k: np.asarray(a) for k, a in (arrays[5] if len(arrays) > 5 else {}).items()}
     n, dtype = valid.shape[0], points.dtype
     keep = (valid & np.any(sqrt_w > 0, axis=-1)).reshape(n, -1)
     count = keep.sum(axis=1)
@@ -247,14 +258,16 @@ def pixel_views(arrays, target, sqrt_w, background, pixels: int | None = None):
                 sqrt_weight=_gather(take, real, sqrt_w).astype(dtype),
                 background=bg.astype(dtype), points=_gather(take, real, points),
                 normals=_gather(take, real, normals), view_dirs=_gather(take, real, view_dirs),
-                object_index=_gather(take, real, obj), kind="pixels")
+                object_index=_gather(take, real, obj), kind="pixels",
+                **{k: _gather(take, real, a) for k, a in extras.items()})
     return view, count
 
 
 def _pixel_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
     """Per-pixel points, normals and view directions of the drawn pixels with weight."""
     arrays = jax.device_get((fragments.valid[..., 0],) + pixel_arrays(scene, fragments))
-    view, _ = pixel_views([a[None] for a in arrays], np.asarray(target)[None],
+    view, _ = pixel_views(jax.tree_util.tree_map(lambda a: a[None], arrays),
+                          np.asarray(target)[None],
                           np.asarray(sqrt_w)[None], np.asarray(scene.background)[None])
     return jax.tree_util.tree_map(lambda x: x[0], view)
 
@@ -264,7 +277,7 @@ def _sample_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
     weight, its point, normal, view direction, object and pixel; per such pixel the
     background's share (see View)."""
     n, height, width = scene.raster.supersampling, scene.height, scene.width
-    points, normals, view_dirs, obj = jax.device_get(pixel_arrays(scene, fragments))
+    points, normals, view_dirs, obj, extras = jax.device_get(pixel_arrays(scene, fragments))
     valid = np.asarray(fragments.valid[..., 0])                           # (n H, n W)
     count = valid.reshape(height, n, width, n).sum(axis=(1, 3))            # (H, W)
     keep = (count > 0) & np.any(np.asarray(sqrt_w) > 0, axis=-1)
@@ -286,7 +299,7 @@ def _sample_view(scene: Scene, fragments: Fragments, target, sqrt_w) -> View:
                 points=pick(points), normals=pick(normals), view_dirs=pick(view_dirs),
                 object_index=pick(obj), sample_pixel=np.asarray(pick(sample_pixel), np.int32),
                 fill=np.asarray(share * background, dtype), kind="samples",
-                samples_per_pixel=n * n)
+                samples_per_pixel=n * n, **{k: pick(a) for k, a in extras.items()})
 
 
 _visibility_jit = eqx.filter_jit(lambda scene, points: tuple(

@@ -59,7 +59,11 @@ class FitResult:
         whose meshes share a size class, `diffphong.sizes`), "rasterize" and "solve"
         (programs traced and compiled for them; 0 where this process had them already).
     theta, labels, covariance: the unconstrained solution, one label per free number, and
-        the covariance of the free numbers in their own units (NaN rows for flagged ones).
+        the covariance of the free numbers in their own units (NaN rows for flagged ones);
+        in a texture fit (`fitting.texels`), those of the numbers other than the texels.
+    unseen: in a texture fit, per free texture (keyed "objects[i].diffuse"), a bool array
+        shaped like its texels: True where no weighted pixel samples the texel (it keeps its
+        start value, and its standard error is NaN).
     """
     scene: Scene | list[Scene]
     values: dict[str, np.ndarray]
@@ -81,6 +85,7 @@ class FitResult:
     solve_seconds: float = float("nan")
     programs: dict[str, int] | None = None
     coarse_iterations: int = 0
+    unseen: dict[str, np.ndarray] | None = None
 
     def report(self) -> dict[str, Any]:
         """The JSON-safe "fit" section: standard errors ("unidentifiable" for flagged
@@ -99,6 +104,8 @@ class FitResult:
             "result": self.result,
             "message": self.message,
             "identifiability": self.identifiability,
+            **({} if self.unseen is None else
+               {"unseen_texels": {k: int(np.sum(v)) for k, v in self.unseen.items()}}),
             **({} if self.programs is None else {"programs": self.programs}),
         })
 

@@ -339,13 +339,14 @@ def coarse_problem(problem: Problem, stride: int) -> Problem:
     """`problem` with every `stride`-th pixel of each view (the pixels are in row-major
     order, so these are spread over the whole object)."""
     def thin(view):
-        rows = lambda x: x[..., ::stride, :] if x.ndim >= 2 and x.shape[-1] == 3 else \
+        rows = lambda x: None if x is None else x[..., ::stride, :] if x.ndim >= 2 else \
             x[..., ::stride]
-        return eqx.tree_at(lambda v: (v.target, v.sqrt_weight, v.points, v.normals,
-                                      v.view_dirs, v.object_index), view,
-                           (rows(view.target), rows(view.sqrt_weight), rows(view.points),
-                            rows(view.normals), rows(view.view_dirs),
-                            view.object_index[..., ::stride]))
+        per_pixel = ("target", "sqrt_weight", "points", "normals", "view_dirs", "uv", "colors")
+        changes = {name: rows(getattr(view, name)) for name in per_pixel}
+        changes["object_index"] = view.object_index[..., ::stride]
+        if view.visibility is not None:  # each light's (n, 1), cached with fixed lights
+            changes["visibility"] = tuple(rows(v) for v in view.visibility)
+        return dataclasses.replace(view, **changes)
     return Problem(problem.scenes, tuple(thin(v) for v in problem.views), problem.layout)
 
 
