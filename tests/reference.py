@@ -1,7 +1,7 @@
 """A brute-force NumPy (float64) renderer written from shared/SCENE_FORMAT.md: the test oracle.
 
-It shares no code with ``diffphong`` on purpose (it parses OBJ itself and applies the page's
-defaults itself), so that a bug can only hide if both sides make it independently. It is
+It shares no code with ``diffphong`` on purpose (it parses OBJ and PLY itself, decodes sRGB
+itself and applies the page's defaults itself; images are read through OpenImageIO), so that a bug can only hide if both sides make it independently. It is
 slow by design: every pixel tests every face.
 
 - ``render_hard``: rays through pixel centres, Moller-Trumbore against every face, depth
@@ -13,6 +13,10 @@ divisor ``c + l d + q d^2`` (``attenuation_k`` standing for c = k, l = 1), the B
 ``max(N.H, 0)^s`` with ``H = normalize(L + V)``, and supersampling: every pixel the mean of
 n x n samples at ``x_ndc = 2 (j + (b + 0.5)/n) / width - 1``,
 ``y_ndc = 1 - 2 (i + (a + 0.5)/n) / height`` (both modes, each sample as a pixel centre is).
+Textures and vertex colours: OBJ ``vt`` / PLY ``u v`` (``s t``, ``texture_u texture_v``) per
+face corner, PLY ``red green blue`` (8-bit: sRGB decoded; float: linear), material values
+``{"texture": file}`` (bilinear between texel centres, clamped to the edge texels' centres) and
+``{"vertex_colors": true}``, evaluated where the model is (``shade``).
 
 Frames: "world" is the scene's frame; "view" has x along r, y along u, looking along -z;
 "screen" is NDC with x multiplied by the aspect ratio (a pixel is 2/height wide both ways).
@@ -46,16 +50,50 @@ def triple(value) -> np.ndarray:
 
 def _obj_index(field: str, count: int) -> int:
     index = int(field)
-    return index - 1 if index > 0 else count + index
+    resolved = index - 1 if index > 0 else count + index
+    if not 0 <= resolved < count:
+        raise ValueError(f"OBJ index {field} out of range (1..{count})")
+    return resolved
 
 
-def load_obj(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Positions (V, 3), triangles (F, 3) and per-corner file normals (F, 3, 3) or None.
+@dataclass(frozen=True)
+class MeshFile:
+    """A mesh file as the page reads it.
+
+    vertices (V, 3) world; faces (F, 3); file_normals (F, 3, 3) per corner (NaN where a
+    corner has none) or None; uv (F, 3, 2) texture coordinates per corner (NaN where a corner
+    has none) or None; colors (V, 3) linear RGB or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    file_normals: np.ndarray | None
+    uv: np.ndarray | None = None
+    colors: np.ndarray | None = None
+
+
+def _fan(corners):
+    return [(corners[0], corners[i], corners[i + 1]) for i in range(1, len(corners) - 1)]
+
+
+def _per_corner(table: list, ids: list, width: int) -> np.ndarray | None:
+    """Rows of ``table`` per face corner (index -1: NaN), or None where no corner has one."""
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1, 3)
+    if not (ids >= 0).any():
+        return None
+    rows = np.concatenate([np.asarray(table, dtype=np.float64).reshape(-1, width),
+                           np.full((1, width), np.nan)])
+    return rows[ids]  # index -1 picks the NaN row
+
+
+def read_obj(path) -> MeshFile:
+    """``v``, ``vt`` (u v, a third value ignored), ``vn`` and ``f v[/vt[/vn]]`` records.
 
     Polygons are fanned (0, i, i+1). Corners without a ``vn`` get NaN normals (filled in
-    from the faces by ``corner_normals``).
+    from the faces by ``corner_normals``), corners without a ``vt`` NaN coordinates.
     """
-    positions, normals, faces, normal_ids = [], [], [], []
+    positions, texcoords, normals = [], [], []
+    faces, uv_ids, normal_ids = [], [], []
     with open(path) as file:
         for line in file:
             fields = line.split("#", 1)[0].split()
@@ -63,26 +101,161 @@ def load_obj(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
                 continue
             if fields[0] == "v":
                 positions.append([float(x) for x in fields[1:4]])
+            elif fields[0] == "vt":
+                texcoords.append([float(x) for x in fields[1:3]])
             elif fields[0] == "vn":
                 normals.append([float(x) for x in fields[1:4]])
             elif fields[0] == "f":
                 corners = [corner.split("/") for corner in fields[1:]]
                 vids = [_obj_index(c[0], len(positions)) for c in corners]
-                nids = [
-                    _obj_index(c[2], len(normals)) if len(c) >= 3 and c[2] else -1
-                    for c in corners
-                ]
-                for i in range(1, len(vids) - 1):
-                    faces.append((vids[0], vids[i], vids[i + 1]))
-                    normal_ids.append((nids[0], nids[i], nids[i + 1]))
-    vertices = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    normal_ids = np.asarray(normal_ids, dtype=np.int64).reshape(-1, 3)
-    if not (normal_ids >= 0).any():
-        return vertices, faces, None
-    table = np.concatenate([np.asarray(normals, dtype=np.float64).reshape(-1, 3),
-                            np.full((1, 3), np.nan)])
-    return vertices, faces, table[normal_ids]  # index -1 picks the NaN row
+                tids = [_obj_index(c[1], len(texcoords)) if len(c) >= 2 and c[1] else -1
+                        for c in corners]
+                nids = [_obj_index(c[2], len(normals)) if len(c) >= 3 and c[2] else -1
+                        for c in corners]
+                faces += _fan(vids)
+                uv_ids += _fan(tids)
+                normal_ids += _fan(nids)
+    return MeshFile(vertices=np.asarray(positions, dtype=np.float64).reshape(-1, 3),
+                    faces=np.asarray(faces, dtype=np.int64).reshape(-1, 3),
+                    file_normals=_per_corner(normals, normal_ids, 3),
+                    uv=_per_corner(texcoords, uv_ids, 2))
+
+
+def load_obj(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Positions (V, 3), triangles (F, 3) and per-corner file normals (F, 3, 3) or None."""
+    mesh = read_obj(path)
+    return mesh.vertices, mesh.faces, mesh.file_normals
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function's inverse (IEC 61966-2-1), for values in [0, 1]."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+              "float64": "f8"}
+_PLY_UV_NAMES = (("u", "v"), ("s", "t"), ("texture_u", "texture_v"))
+
+
+def _ply_header(data: bytes):
+    """(format, elements, body offset); an element is (name, count, properties), a
+    property (name, dtype string) or (name, (count dtype, item dtype)) for a list."""
+    end = data.index(b"end_header")
+    body = data.index(b"\n", end) + 1
+    lines = data[:end].decode("ascii").splitlines()
+    if lines[0].strip() != "ply":
+        raise ValueError("not a PLY file")
+    fmt, elements = None, []
+    for line in lines[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and words[1] == "list":
+            elements[-1][2].append((words[4], (_PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
+        elif words[0] == "property":
+            elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+    return fmt, elements, body
+
+
+def _ply_ascii(tokens, position, count, properties):
+    """One element's rows from ASCII tokens: ({property: values}, new position)."""
+    columns = {name: [] for name, _ in properties}
+    for _ in range(count):
+        for name, kind in properties:
+            if isinstance(kind, tuple):
+                n = int(tokens[position])
+                columns[name].append([float(x) for x in tokens[position + 1:position + 1 + n]])
+                position += 1 + n
+            else:
+                columns[name].append(float(tokens[position]))
+                position += 1
+    types = dict(properties)
+    return {name: (values if isinstance(types[name], tuple) else np.asarray(values))
+            for name, values in columns.items()}, position
+
+
+def _ply_binary(data, offset, count, properties, order):
+    """One element's rows from binary data: ({property: values}, new offset)."""
+    if not any(isinstance(kind, tuple) for _, kind in properties):
+        dtype = np.dtype([(name, order + kind) for name, kind in properties])
+        rows = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        return {name: rows[name] for name, _ in properties}, offset + count * dtype.itemsize
+    columns = {name: [] for name, _ in properties}
+    for _ in range(count):
+        for name, kind in properties:
+            if isinstance(kind, tuple):
+                count_type, item_type = np.dtype(order + kind[0]), np.dtype(order + kind[1])
+                n = int(np.frombuffer(data, count_type, 1, offset)[0])
+                offset += count_type.itemsize
+                columns[name].append(np.frombuffer(data, item_type, n, offset).tolist())
+                offset += n * item_type.itemsize
+            else:
+                value = np.dtype(order + kind)
+                columns[name].append(np.frombuffer(data, value, 1, offset)[0])
+                offset += value.itemsize
+    types = dict(properties)
+    return {name: (values if isinstance(types[name], tuple) else np.asarray(values))
+            for name, values in columns.items()}, offset
+
+
+def read_ply(path) -> MeshFile:
+    """ASCII or binary PLY: vertex x y z, optional nx ny nz, u v (or s t, texture_u
+    texture_v), red green blue (8-bit: sRGB, decoded; float: linear); face vertex_indices
+    (or vertex_index) lists, fanned (0, i, i+1)."""
+    data = Path(path).read_bytes()
+    fmt, elements, offset = _ply_header(data)
+    tokens = data[offset:].split() if fmt == "ascii" else None
+    position, tables, types = 0, {}, {}
+    for name, count, properties in elements:
+        if fmt == "ascii":
+            tables[name], position = _ply_ascii(tokens, position, count, properties)
+        elif fmt in ("binary_little_endian", "binary_big_endian"):
+            order = "<" if fmt == "binary_little_endian" else ">"
+            tables[name], offset = _ply_binary(data, offset, count, properties, order)
+        else:
+            raise ValueError(f"unknown PLY format {fmt!r}")
+        types[name] = dict(properties)
+    vertex, vertex_types = tables["vertex"], types["vertex"]
+    vertices = np.stack([np.asarray(vertex[c], np.float64) for c in "xyz"], -1)
+    lists = tables["face"].get("vertex_indices", tables["face"].get("vertex_index"))
+    faces = np.asarray([t for polygon in lists for t in _fan([int(i) for i in polygon])],
+                       dtype=np.int64).reshape(-1, 3)
+    file_normals = None
+    if all(c in vertex for c in ("nx", "ny", "nz")):
+        file_normals = np.stack([np.asarray(vertex[c], np.float64)
+                                 for c in ("nx", "ny", "nz")], -1)[faces]
+    uv = None
+    for u_name, v_name in _PLY_UV_NAMES:
+        if u_name in vertex and v_name in vertex:
+            uv = np.stack([np.asarray(vertex[u_name], np.float64),
+                           np.asarray(vertex[v_name], np.float64)], -1)[faces]
+            break
+    colors = None
+    if all(c in vertex for c in ("red", "green", "blue")):
+        kinds = {vertex_types[c] for c in ("red", "green", "blue")}
+        rgb = np.stack([np.asarray(vertex[c], np.float64) for c in ("red", "green", "blue")],
+                       -1)
+        if kinds == {"u1"}:
+            colors = srgb_to_linear(rgb / 255.0)
+        elif kinds <= {"f4", "f8"}:
+            colors = rgb
+        else:
+            raise ValueError(f"PLY colours of types {sorted(kinds)}: neither 8-bit nor float")
+    return MeshFile(vertices=vertices, faces=faces, file_normals=file_normals, uv=uv,
+                    colors=colors)
+
+
+def read_mesh(path) -> MeshFile:
+    if Path(path).suffix.lower() == ".ply":
+        return read_ply(path)
+    return read_obj(path)
 
 
 def face_normals_unnormalized(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -109,6 +282,56 @@ def corner_normals(vertices, faces, file_normals) -> np.ndarray:
     if file_normals is None:
         return computed
     return np.where(np.isnan(file_normals), computed, normalize(file_normals))
+
+
+# --------------------------------------------------------------------------- textures
+
+
+def read_texture(path, *, as_stored: bool = False) -> np.ndarray:
+    """Texels (Ht, Wt, C) float64 of an image file through OpenImageIO, row 0 the file's top
+    row. Integer pixels are scaled to [0, 1] (value / max); PNG and JPEG are then decoded
+    from sRGB unless ``as_stored`` (a shininess texture); EXR, HDR and TIFF are linear."""
+    import OpenImageIO as oiio
+
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # never premultiply a PNG's colour
+    image = oiio.ImageInput.open(str(path), config)
+    if image is None:
+        raise ValueError(f"{path}: cannot read texture: {oiio.geterror()}")
+    try:
+        fmt = image.format_name()
+        pixels = image.read_image(0, 0, 0, image.spec().nchannels, oiio.UNKNOWN)  # native
+    finally:
+        image.close()
+    pixels = np.asarray(pixels)
+    if np.issubdtype(pixels.dtype, np.integer):
+        texels = pixels.astype(np.float64) / np.iinfo(pixels.dtype).max
+    else:
+        texels = pixels.astype(np.float64)
+    texels = texels.reshape(texels.shape[0], texels.shape[1], -1)
+    if fmt in ("png", "jpeg") and not as_stored:
+        texels = srgb_to_linear(texels)
+    return texels
+
+
+def texture_lookup(texels: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookup (N, C) of texels (Ht, Wt, C) at texture coordinates uv (N, 2).
+
+    Texel (row i, column j) is centred at u = (j + 0.5) / Wt, v = 1 - (i + 0.5) / Ht; u and
+    v are first clamped to the centres of the edge texels, then the four nearest centres
+    are blended.
+    """
+    height, width = texels.shape[:2]
+    u = np.clip(uv[:, 0], 0.5 / width, 1 - 0.5 / width)
+    v = np.clip(uv[:, 1], 0.5 / height, 1 - 0.5 / height)
+    column = u * width - 0.5  # in [0, Wt - 1]: texel centres at integers
+    row = (1 - v) * height - 0.5
+    j0 = np.clip(np.floor(column).astype(np.int64), 0, max(width - 2, 0))
+    i0 = np.clip(np.floor(row).astype(np.int64), 0, max(height - 2, 0))
+    j1, i1 = np.minimum(j0 + 1, width - 1), np.minimum(i0 + 1, height - 1)
+    fx, fy = (column - j0)[:, None], (row - i0)[:, None]
+    return ((1 - fx) * (1 - fy) * texels[i0, j0] + fx * (1 - fy) * texels[i0, j1]
+            + (1 - fx) * fy * texels[i1, j0] + fx * fy * texels[i1, j1])
 
 
 @dataclass(frozen=True)
@@ -198,7 +421,7 @@ class Scene:
     cull_backfaces: bool
     triangles: np.ndarray  # (F, 3 corners, 3) world
     normals: np.ndarray  # (F, 3 corners, 3) unit, world
-    ambient: np.ndarray  # (F, 3)
+    ambient: np.ndarray  # (F, 3): constants (0 where the object's value varies)
     diffuse: np.ndarray  # (F, 3)
     specular: np.ndarray  # (F, 3)
     shininess: np.ndarray  # (F,)
@@ -210,22 +433,66 @@ class Scene:
     shadow_bias: float | None = None  # None: no shadows
     shadow_width: float = 0.0  # soft shadows' width (soft mode)
     soft: bool = False
+    object_ids: np.ndarray | None = None  # (F,) the object each face belongs to
+    uv: np.ndarray | None = None  # (F, 3 corners, 2) texture coordinates, NaN where none
+    colors: np.ndarray | None = None  # (F, 3 corners, 3) linear vertex colours, NaN where none
+    # (object, material name, texels (Ht, Wt, C) or None for the vertex colours): the
+    # material values that vary over a surface
+    varying: tuple = ()
+
+
+MATERIAL_NAMES = ("ambient", "diffuse", "specular", "shininess")
+
+
+def parse_material_value(value, name: str, mesh: MeshFile, base_dir, field: str):
+    """A material value: ("constant", triple or number), ("texture", texels (Ht, Wt, C)) or
+    ("vertex_colors", None). Raises ValueError naming ``field`` where the mesh lacks what
+    the value needs."""
+    if isinstance(value, dict) and "texture" in value:
+        if mesh.uv is None or np.isnan(mesh.uv).any():
+            raise ValueError(f"{field}: a texture on a mesh without texture coordinates")
+        texels = read_texture(Path(base_dir) / value["texture"],
+                              as_stored=name == "shininess")
+        if name == "shininess":
+            return "texture", texels[..., :1]
+        if texels.shape[-1] < 3:  # grey (and grey + alpha): the first channel for all three
+            return "texture", np.repeat(texels[..., :1], 3, axis=-1)
+        return "texture", texels[..., :3]
+    if isinstance(value, dict) and value.get("vertex_colors") is True:
+        if name == "shininess":
+            raise ValueError(f"{field}: vertex colours are for the colours only")
+        if mesh.colors is None:
+            raise ValueError(f"{field}: vertex colours on a mesh without colours")
+        return "vertex_colors", None
+    if isinstance(value, dict):
+        raise ValueError(f"{field}: unknown material value {value!r}")
+    return "constant", float(value) if name == "shininess" else triple(value)
 
 
 def parse_scene(scene: dict, base_dir) -> Scene:
     image = scene["image"]
     triangles, normals, materials = [], [], {"ambient": [], "diffuse": [], "specular": [],
                                              "shininess": [], "blinn": []}
-    all_vertices = []
-    for obj in scene["objects"]:
-        vertices, faces, file_normals = load_obj(Path(base_dir) / obj["mesh"])
+    all_vertices, object_ids, uvs, colors, varying = [], [], [], [], []
+    for index, obj in enumerate(scene["objects"]):
+        mesh = read_mesh(Path(base_dir) / obj["mesh"])
+        vertices, faces = mesh.vertices, mesh.faces
         all_vertices.append(vertices)
         triangles.append(vertices[faces])
-        normals.append(corner_normals(vertices, faces, file_normals))
+        normals.append(corner_normals(vertices, faces, mesh.file_normals))
+        object_ids.append(np.full(len(faces), index))
+        uvs.append(mesh.uv if mesh.uv is not None else np.full((len(faces), 3, 2), np.nan))
+        colors.append(mesh.colors[faces] if mesh.colors is not None
+                      else np.full((len(faces), 3, 3), np.nan))
         material = obj["material"]
-        for name in ("ambient", "diffuse", "specular"):
-            materials[name].append(np.tile(triple(material[name]), (len(faces), 1)))
-        materials["shininess"].append(np.full(len(faces), float(material["shininess"])))
+        for name in MATERIAL_NAMES:
+            kind, value = parse_material_value(material[name], name, mesh, base_dir,
+                                               f"objects[{index}].material.{name}")
+            if kind != "constant":
+                varying.append((index, name, value))
+                value = 0.0 if name == "shininess" else np.zeros(3)
+            shape = (len(faces),) if name == "shininess" else (len(faces), 1)
+            materials[name].append(np.tile(value, shape))
         model = material.get("specular_model", "phong")
         if model not in ("phong", "blinn"):
             raise ValueError(f"unknown specular_model {model!r}")
@@ -267,21 +534,44 @@ def parse_scene(scene: dict, base_dir) -> Scene:
         sigma=float(raster.get("sigma", 1e-4)),
         gamma=float(raster.get("gamma", 1e-4)),
         faces_per_pixel=int(raster.get("faces_per_pixel", 8)),
+        object_ids=np.concatenate(object_ids), uv=np.concatenate(uvs),
+        colors=np.concatenate(colors), varying=tuple(varying),
     )
 
 
 # --------------------------------------------------------------------------- shading
 
 
-def phong_model(scene: Scene, points, normals, face_ids) -> np.ndarray:
-    """The page's Phong model at world points (N, 3) with unit normals (N, 3)."""
+def material_at(scene: Scene, face_ids, uv=None, colors=None) -> dict:
+    """The material of faces ``face_ids`` (N,) at texture coordinates uv (N, 2) and vertex
+    colours (N, 3) (where the material is evaluated: see ``shade``): {name: (N, 3), and
+    shininess (N,)}."""
+    values = {name: getattr(scene, name)[face_ids].copy() for name in MATERIAL_NAMES}
+    objects = scene.object_ids[face_ids]
+    for index, name, texels in scene.varying:
+        rows = objects == index
+        if not rows.any():
+            continue
+        if texels is None:
+            value = colors[rows]
+        else:
+            value = texture_lookup(texels, uv[rows])
+        values[name][rows] = value[:, 0] if name == "shininess" else value
+    return values
+
+
+def phong_model(scene: Scene, points, normals, face_ids, material=None) -> np.ndarray:
+    """The page's Phong model at world points (N, 3) with unit normals (N, 3), with the
+    material ``material_at`` gives there (default: the faces' constants)."""
     camera = scene.camera
+    if material is None:
+        material = {name: getattr(scene, name)[face_ids] for name in MATERIAL_NAMES}
     if camera.perspective:
         view_dirs = normalize(camera.eye - points)
     else:
         view_dirs = np.broadcast_to(-camera.forward, points.shape)
-    specular, shininess = scene.specular[face_ids], scene.shininess[face_ids][:, None]
-    colour = scene.ambient_light * scene.ambient[face_ids]
+    specular, shininess = material["specular"], material["shininess"][:, None]
+    colour = scene.ambient_light * material["ambient"]
     for position, intensity in zip(scene.light_positions, scene.light_intensities):
         to_light = position - points
         distance = np.linalg.norm(to_light, axis=-1, keepdims=True)
@@ -295,7 +585,7 @@ def phong_model(scene: Scene, points, normals, face_ids) -> np.ndarray:
             n_dot_h = np.maximum(np.sum(normals * half, -1, keepdims=True) / length, 0.0)
         n_dot_h = np.where(length > 0, n_dot_h, 0.0)  # L = -V: no half vector, no highlight
         base = np.where(scene.blinn[face_ids][:, None], n_dot_h, r_dot_v)
-        diffuse = scene.diffuse[face_ids] * np.maximum(n_dot_l, 0.0)
+        diffuse = material["diffuse"] * np.maximum(n_dot_l, 0.0)
         spec = np.where(n_dot_l > 0, specular * base**shininess, 0.0)
         if scene.shadow_bias is not None:
             visible = visibility(scene, points, position)[:, None]
@@ -399,25 +689,46 @@ def visibility(scene: Scene, points, position, chunk: int = 512) -> np.ndarray:
     return out
 
 
-def shade(scene: Scene, face_ids: np.ndarray, barycentrics: np.ndarray) -> np.ndarray:
+def shade(scene: Scene, face_ids: np.ndarray, barycentrics: np.ndarray,
+          attribute_barycentrics: np.ndarray | None = None) -> np.ndarray:
     """Colour of the points of original faces ``face_ids`` (N,) at world-space
-    barycentrics (N, 3), in the scene's shading mode."""
+    barycentrics (N, 3), in the scene's shading mode.
+
+    The material is evaluated where the model is: per pixel at the interpolated texture
+    coordinates and vertex colours (phong); at each face corner with that corner's
+    coordinates and its vertex's colour (gouraud); at the mean of the three corners'
+    coordinates (flat). The page says nothing of flat vertex colours: here the mean of the
+    three vertices' colours, as for the coordinates.
+
+    ``attribute_barycentrics`` (N, 3), only for the tests' own checks: interpolate texture
+    coordinates and colours (phong) with these instead (e.g. screen-space ones, the wrong
+    model that a perspective-correctness test must reject).
+    """
     corners = scene.triangles[face_ids]  # (N, 3, 3)
+    corner_uv, corner_colors = scene.uv[face_ids], scene.colors[face_ids]
     if scene.shading == "phong":
         points = np.einsum("nc,ncx->nx", barycentrics, corners)
         normals = normalize(np.einsum("nc,ncx->nx", barycentrics, scene.normals[face_ids]))
-        return phong_model(scene, points, normals, face_ids)
+        weights = barycentrics if attribute_barycentrics is None else attribute_barycentrics
+        material = material_at(scene, face_ids, np.einsum("nc,ncx->nx", weights, corner_uv),
+                               np.einsum("nc,ncx->nx", weights, corner_colors))
+        return phong_model(scene, points, normals, face_ids, material)
     if scene.shading == "gouraud":
         n = len(face_ids)
+        corner_faces = np.repeat(face_ids, 3)
+        material = material_at(scene, corner_faces, corner_uv.reshape(-1, 2),
+                               corner_colors.reshape(-1, 3))
         corner_colours = phong_model(
             scene, corners.reshape(-1, 3), scene.normals[face_ids].reshape(-1, 3),
-            np.repeat(face_ids, 3)).reshape(n, 3, 3)
+            corner_faces, material).reshape(n, 3, 3)
         return np.einsum("nc,ncx->nx", barycentrics, corner_colours)
     if scene.shading == "flat":
         centroids = corners.mean(axis=1)
         face_normal = normalize(np.cross(corners[:, 1] - corners[:, 0],
                                          corners[:, 2] - corners[:, 0]))
-        return phong_model(scene, centroids, face_normal, face_ids)
+        material = material_at(scene, face_ids, corner_uv.mean(axis=1),
+                               corner_colors.mean(axis=1))
+        return phong_model(scene, centroids, face_normal, face_ids, material)
     raise ValueError(f"unknown shading {scene.shading!r}")
 
 
@@ -459,9 +770,24 @@ def _intersect(origins, directions, triangles, near, far):
     return np.where(found, nearest, -1), np.stack([1 - u - v, u, v], -1)
 
 
-def render_hard(scene_dict: dict, base_dir, chunk: int = 1024) -> np.ndarray:
+def _screen_barycentrics(scene: Scene, face_ids, barycentrics):
+    """World-space (perspective-correct) barycentrics (N, 3) of points of faces ``face_ids``
+    turned into screen-space (affine) ones: lambda_i = b_i z_i / sum_j b_j z_j, z the
+    corners' depths (the same under orthographic projection)."""
+    if not scene.camera.perspective:
+        return barycentrics
+    depths = -scene.camera.to_view(scene.triangles[face_ids])[..., 2]  # (N, 3)
+    weights = barycentrics * depths
+    return weights / weights.sum(-1, keepdims=True)
+
+
+def render_hard(scene_dict: dict, base_dir, chunk: int = 1024,
+                affine_attributes: bool = False) -> np.ndarray:
     """The scene ray-cast at pixel centres (with supersampling n: at each pixel's n x n
-    samples, averaged): (H, W, 3) float64."""
+    samples, averaged): (H, W, 3) float64.
+
+    ``affine_attributes``: the wrong model, for the tests' own checks: texture coordinates
+    and vertex colours (phong) interpolated with screen-space barycentrics."""
     scene = parse_scene(scene_dict, base_dir)
     camera = scene.camera
     n = scene.supersampling
@@ -475,7 +801,9 @@ def render_hard(scene_dict: dict, base_dir, chunk: int = 1024) -> np.ndarray:
                                            camera.near, camera.far)
         found = nearest >= 0
         if found.any():
-            image[rows][found] = shade(scene, face_index[nearest[found]], barycentrics[found])
+            faces, weights = face_index[nearest[found]], barycentrics[found]
+            attributes = _screen_barycentrics(scene, faces, weights) if affine_attributes else None
+            image[rows][found] = shade(scene, faces, weights, attributes)
     return image.reshape(camera.height, camera.width, n * n, 3).mean(axis=2)
 
 
