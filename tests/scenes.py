@@ -153,6 +153,103 @@ def write_obj(path, vertices, faces, normals=None, style: str = "v") -> Path:
     return path
 
 
+def write_obj_uv(path, vertices, faces, uv, normals=None) -> Path:
+    """Write an OBJ whose corners carry texture coordinates: ``uv`` (F, 3, 2) per face
+    corner, written as one ``vt`` per distinct pair and ``f v/vt`` corners (``v/vt/vn``
+    with ``normals`` (V, 3), each vertex its own ``vn``)."""
+    path = Path(path)
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, float).tolist()]
+    if normals is not None:
+        lines += [f"vn {x!r} {y!r} {z!r}" for x, y, z in np.asarray(normals, float).tolist()]
+    index: dict[tuple[float, float], int] = {}
+    corners = []
+    for face_uv in np.asarray(uv, float).tolist():
+        for pair in face_uv:
+            if tuple(pair) not in index:
+                index[tuple(pair)] = len(index) + 1
+                lines.append(f"vt {pair[0]!r} {pair[1]!r}")
+            corners.append(index[tuple(pair)])
+    corners = np.asarray(corners).reshape(-1, 3)
+    for face, ids in zip(np.asarray(faces).tolist(), corners.tolist()):
+        if normals is None:
+            lines.append("f " + " ".join(f"{v + 1}/{t}" for v, t in zip(face, ids)))
+        else:
+            lines.append("f " + " ".join(f"{v + 1}/{t}/{v + 1}" for v, t in zip(face, ids)))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def write_ply(path, vertices, faces, *, normals=None, uv=None, colors=None, binary=True,
+              uv_names=("u", "v")) -> Path:
+    """Write a PLY (binary little-endian or ASCII) with per-vertex float32 x y z, optional
+    nx ny nz, uv (V, 2) under ``uv_names``, and ``colors`` (V, 3): uint8 arrays as uchar
+    red green blue (sRGB), float arrays as float (linear); faces as uchar/int lists."""
+    path = Path(path)
+    vertices = np.asarray(vertices, float)
+    columns = [("x", "f4", vertices[:, 0]), ("y", "f4", vertices[:, 1]),
+               ("z", "f4", vertices[:, 2])]
+    if normals is not None:
+        normals = np.asarray(normals, float)
+        columns += [(n, "f4", normals[:, i]) for i, n in enumerate(("nx", "ny", "nz"))]
+    if uv is not None:
+        uv = np.asarray(uv, float)
+        columns += [(uv_names[0], "f4", uv[:, 0]), (uv_names[1], "f4", uv[:, 1])]
+    if colors is not None:
+        colors = np.asarray(colors)
+        kind = "u1" if colors.dtype == np.uint8 else "f4"
+        columns += [(n, kind, colors[:, i]) for i, n in enumerate(("red", "green", "blue"))]
+    names = {"f4": "float", "u1": "uchar"}
+    faces = np.asarray(faces, dtype=np.int64)
+    header = ["ply", "format " + ("binary_little_endian" if binary else "ascii") + " 1.0",
+              f"element vertex {len(vertices)}"]
+    header += [f"property {names[kind]} {name}" for name, kind, _ in columns]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices",
+               "end_header"]
+    text = "\n".join(header) + "\n"
+    if binary:
+        rows = np.zeros(len(vertices), dtype=[(name, "<" + kind) for name, kind, _ in columns])
+        for name, _, values in columns:
+            rows[name] = values
+        face_rows = np.zeros(len(faces), dtype=[("n", "u1"), ("ids", "<i4", (3,))])
+        face_rows["n"], face_rows["ids"] = 3, faces
+        path.write_bytes(text.encode("ascii") + rows.tobytes() + face_rows.tobytes())
+    else:
+        text_of = lambda kind, x: repr(float(np.float32(x))) if kind == "f4" else str(int(x))
+        lines = [" ".join(text_of(kind, values[v]) for _, kind, values in columns)
+                 for v in range(len(vertices))]
+        lines += ["3 " + " ".join(str(int(i)) for i in face) for face in faces]
+        path.write_text(text + "\n".join(lines) + "\n")
+    return path
+
+
+def write_texture(path, texels) -> Path:
+    """Write texels (Ht, Wt, C), row 0 the image's top row, through OpenImageIO: uint8
+    arrays as 8-bit (for PNG: the stored sRGB codes), others as float32 (EXR)."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    texels = np.asarray(texels)
+    texels = texels.reshape(texels.shape[0], texels.shape[1], -1)
+    pixel_type = "uint8" if texels.dtype == np.uint8 else "float"
+    if pixel_type == "float":
+        texels = texels.astype(np.float32)
+    output = oiio.ImageOutput.create(str(path))
+    if output is None:
+        raise RuntimeError(oiio.geterror())
+    height, width, channels = texels.shape
+    output.open(str(path), oiio.ImageSpec(width, height, channels, pixel_type))
+    output.write_image(np.ascontiguousarray(texels))
+    output.close()
+    return path
+
+
+def planar_uv(vertices, faces, scale=(0.5, 0.5), offset=(0.5, 0.5)) -> np.ndarray:
+    """Texture coordinates per face corner (F, 3, 2) from the vertices' x and y:
+    u = scale_u x + offset_u, v = scale_v y + offset_v."""
+    xy = np.asarray(vertices, float)[np.asarray(faces)][..., :2]
+    return xy * np.asarray(scale, float) + np.asarray(offset, float)
+
+
 # --------------------------------------------------------------------------- scenes
 
 

@@ -373,3 +373,125 @@ def test_soft_tends_to_hard(tmp_path, shading, camera):
     soft = render_soft(_soft(scene, 1e-9, 1e-9), tmp_path)
     differ = np.abs(hard - soft).max(-1) > 1e-9
     assert differ.mean() < 0.01, differ.sum()
+
+
+# --------------------------------------------------------------------------- textures
+
+
+def test_srgb_decode_by_hand():
+    from reference import srgb_to_linear
+
+    codes = np.array([0, 10, 128, 255]) / 255
+    # 10/255 = 0.0392 <= 0.04045 is on the linear segment; 128/255 on the power segment
+    expected = [0.0, 10 / 255 / 12.92, ((128 / 255 + 0.055) / 1.055) ** 2.4, 1.0]
+    np.testing.assert_allclose(srgb_to_linear(codes), expected, rtol=0, atol=TIGHT)
+    assert srgb_to_linear(128 / 255) == pytest.approx(0.2158605, abs=1e-7)
+    # the two segments meet at 0.04045 (to the standard's 4 digits)
+    assert srgb_to_linear(0.04045) == pytest.approx(((0.04045 + 0.055) / 1.055) ** 2.4,
+                                                    rel=1e-4)
+
+
+def test_texture_lookup_by_hand():
+    """Texel (i, j) of a 2 x 3 texture is centred at u = (j + 0.5) / 3, v = 1 - (i + 0.5) / 2:
+    exact there, linear between centres, constant beyond the edge texels' centres."""
+    from reference import texture_lookup
+
+    texels = np.arange(2 * 3 * 3, dtype=np.float64).reshape(2, 3, 3) ** 1.5
+    centres = [((j + 0.5) / 3, 1 - (i + 0.5) / 2) for i in range(2) for j in range(3)]
+    np.testing.assert_allclose(texture_lookup(texels, np.array(centres)),
+                               texels.reshape(6, 3), atol=TIGHT)
+    # a quarter of the way from column 0's centre to column 1's, on row 1 (v = 0.25)
+    u = 0.5 / 3 + 0.25 / 3
+    np.testing.assert_allclose(texture_lookup(texels, np.array([[u, 0.25]]))[0],
+                               0.75 * texels[1, 0] + 0.25 * texels[1, 1], atol=TIGHT)
+    # midway between the four centres of columns 1-2, rows 0-1
+    np.testing.assert_allclose(texture_lookup(texels, np.array([[2 / 3, 0.5]]))[0],
+                               texels[:, 1:].reshape(4, 3).mean(0), atol=TIGHT)
+    # clamped: far outside [0, 1] and inside the half-texel border give the corner texels
+    for uv, texel in [((-3.0, 7.0), texels[0, 0]), ((0.1, 0.9), texels[0, 0]),
+                      ((1.2, -0.5), texels[1, 2]), ((0.95, 0.1), texels[1, 2])]:
+        np.testing.assert_allclose(texture_lookup(texels, np.array([uv]))[0], texel,
+                                   atol=TIGHT)
+    one = np.full((1, 1, 3), 0.3)
+    np.testing.assert_allclose(texture_lookup(one, np.array([[0.2, 0.7], [5, -5]])), 0.3,
+                               atol=TIGHT)
+
+
+@pytest.mark.parametrize("binary", [True, False], ids=["binary", "ascii"])
+@pytest.mark.parametrize("uv_names", [("u", "v"), ("s", "t"), ("texture_u", "texture_v")])
+def test_ply_reads_as_the_obj_does(tmp_path, binary, uv_names):
+    from reference import read_obj, read_ply, srgb_to_linear
+    from scenes import write_obj_uv, write_ply
+
+    vertices, faces = icosphere(1)
+    rng = np.random.default_rng(3)
+    uv = rng.random((len(vertices), 2))
+    codes = rng.integers(0, 256, (len(vertices), 3)).astype(np.uint8)
+    ply = read_ply(write_ply(tmp_path / "m.ply", vertices, faces, normals=vertices, uv=uv,
+                             colors=codes, binary=binary, uv_names=uv_names))
+    obj = read_obj(write_obj_uv(tmp_path / "m.obj", vertices, faces, uv[faces], vertices))
+    np.testing.assert_array_equal(ply.faces, obj.faces)
+    for name in ("vertices", "file_normals", "uv"):  # the PLY holds float32
+        np.testing.assert_allclose(getattr(ply, name), getattr(obj, name), atol=1e-6)
+    np.testing.assert_allclose(ply.colors, srgb_to_linear(codes / 255), atol=TIGHT)
+    linear = rng.random((len(vertices), 3)).astype(np.float32)
+    ply = read_ply(write_ply(tmp_path / "f.ply", vertices, faces, colors=linear,
+                             binary=binary))
+    assert ply.uv is None and ply.file_normals is None
+    np.testing.assert_array_equal(ply.colors, linear)
+
+
+def test_obj_texture_coordinates_per_corner(tmp_path):
+    """`f v/vt/vn` gives each face corner its own vt (a seam: one vertex, two vt), negative
+    indices count back from the last record, and a vt index past the end is an error."""
+    from reference import read_obj
+
+    path = tmp_path / "seam.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0.1 0.2\nvt 0.3 0.4\n"
+                    "vt 0.5 0.6 0.0\nvt 0.7 0.8\nvn 0 0 1\n"
+                    "f 1/1/1 2/2/1 3/3/1\nf 2/4/1 4/-1/1 3/-4/1\n")
+    mesh = read_obj(path)
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [1, 3, 2]])
+    np.testing.assert_array_equal(mesh.uv, [[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]],
+                                            [[0.7, 0.8], [0.7, 0.8], [0.1, 0.2]]])
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/2 3/1\n")
+    with pytest.raises(ValueError, match="out of range"):
+        read_obj(path)
+
+
+@pytest.mark.parametrize("shading", ["phong", "gouraud", "flat"])
+@pytest.mark.parametrize("mode", ["hard", "soft"])
+def test_constant_texture_and_vertex_colours_render_as_the_constant(tmp_path, shading, mode):
+    """A 1x1 texture, a uniform 2x3 one and vertex colours all equal to a constant render
+    exactly as that constant, wherever the material is evaluated."""
+    from scenes import planar_uv, write_obj_uv, write_ply, write_texture
+
+    vertices, faces = transformed(icosphere(1, 0.9), rotation([1, 1, 0], 20))
+    write_ply(tmp_path / "mesh.ply", vertices, faces,
+              colors=np.tile(np.float32(R_DIF), (len(vertices), 1)), binary=False)
+    write_texture(tmp_path / "dif.exr", np.float32(R_DIF).reshape(1, 1, 3))
+    write_texture(tmp_path / "spec.exr", np.tile(np.float32(R_SPEC), (2, 3, 1)))
+    write_texture(tmp_path / "shin.exr", np.full((2, 2, 1), SHININESS, np.float32))
+    raster = {"mode": mode, "sigma": 3e-3, "gamma": 1e-2}
+    render = render_hard if mode == "hard" else render_soft
+    camera = perspective_camera(eye=(0.3, 0.5, 3.0))
+    scene, _ = _single(tmp_path, (vertices, faces), (2, 2, 3), camera, shading=shading,
+                       raster=raster, mat=_material(diffuse=np.float32(R_DIF).tolist(),
+                                                    specular=np.float32(R_SPEC).tolist()))
+    write_obj_uv(tmp_path / "mesh.obj", vertices, faces, planar_uv(vertices, faces))
+    constant = render(scene, tmp_path)
+    textured = with_changes(scene)
+    textured["objects"][0]["material"].update(
+        diffuse={"texture": "dif.exr"}, specular={"texture": "spec.exr"},
+        shininess={"texture": "shin.exr"})
+    np.testing.assert_allclose(render(textured, tmp_path), constant, atol=TIGHT)
+    coloured = with_changes(scene)
+    coloured["objects"][0].update(mesh="mesh.ply")
+    coloured["objects"][0]["material"].update(diffuse={"vertex_colors": True},
+                                              ambient={"vertex_colors": True})
+    expected = render(with_changes(scene, objects=[{
+        "mesh": "mesh.obj", "material": dict(scene["objects"][0]["material"],
+                                             ambient=np.float32(R_DIF).tolist())}]),
+        tmp_path)
+    # the PLY holds float32 positions: equal to float32 rounding
+    np.testing.assert_allclose(render(coloured, tmp_path), expected, atol=1e-6)
