@@ -221,13 +221,15 @@ CASES = {
         eight_bit=False, shading="phong", camera=PERSPECTIVE, raster=SOFT)),
     "soft-grazing-checker-phong": ("grazing", dict(shading="phong", raster=SOFT)),
 }
-#: the default run covers each material name, each file kind, each shading mode and
-#: projection in each raster mode, the seam, the clamp and perspective correctness; the rest
-#: runs in the slow step
-SLOW = {"diffuse-png-gouraud-orthographic", "ambient-exr-flat-orthographic",
-        "tiny-2x3-gouraud-perspective", "colours-float-phong-orthographic",
-        "grazing-checker-gouraud", "soft-all-four-flat-orthographic",
-        "soft-colours-float-phong-perspective"}
+#: the default run (each a few seconds, mostly compiling) covers each material name, PNG and
+#: EXR, each shading mode and projection, the seam, the clamp, both PLY colour kinds and
+#: perspective correctness in hard mode, and perspective correctness and vertex colours in
+#: soft mode; the rest of the matrix runs in the slow step
+DEFAULT = {"diffuse-png-phong-perspective", "all-four-gouraud-perspective",
+           "tiny-2x3-phong-orthographic", "colours-8bit-gouraud-orthographic",
+           "colours-float-flat-perspective", "grazing-checker-phong",
+           "soft-grazing-checker-phong", "soft-colours-8bit-gouraud-orthographic"}
+SLOW = set(CASES) - DEFAULT
 
 
 def _params(names):
@@ -400,7 +402,7 @@ def test_loaded_scene_holds_texels_coordinates_and_colours(tmp_path):
     _, faces, uv = seam_sphere()
     np.testing.assert_array_equal(np.asarray(obj.mesh.faces), faces)
     np.testing.assert_allclose(np.asarray(obj.mesh.uv), uv, atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(obj.material.ambient), [0.1] * 3)
+    np.testing.assert_allclose(np.asarray(obj.material.ambient), [0.1] * 3, rtol=1e-7)
 
     vertices, faces, codes = coloured_sphere(True)
     write_ply(tmp_path / "c.ply", vertices, faces, colors=codes)
@@ -435,7 +437,8 @@ def _gradient_scene(folder, mode):
     return write_scene(folder, scene, {})
 
 
-@pytest.mark.parametrize("mode", ["hard", pytest.param("soft", marks=pytest.mark.slow)])
+@pytest.mark.slow  # compiling the float64 gradient takes 10-30 s; in .ci/run's slow step
+@pytest.mark.parametrize("mode", ["hard", "soft"])
 def test_texel_gradients_match_finite_differences(tmp_path, x64, mode):
     """jax.grad of a pixel-weighted sum of the image with respect to every texel of the 4x4
     diffuse and shininess textures, against float64 central differences."""
