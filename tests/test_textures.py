@@ -226,8 +226,9 @@ CASES = {
 #: perspective correctness in hard mode, and perspective correctness and vertex colours in
 #: soft mode; the rest of the matrix runs in the slow step
 DEFAULT = {"diffuse-png-phong-perspective", "all-four-gouraud-perspective",
-           "tiny-2x3-phong-orthographic", "colours-8bit-gouraud-orthographic",
-           "colours-float-flat-perspective", "grazing-checker-phong",
+           "diffuse-png-flat-perspective", "tiny-2x3-phong-orthographic",
+           "colours-8bit-gouraud-orthographic", "colours-float-phong-orthographic",
+           "grazing-checker-phong",
            "soft-grazing-checker-phong", "soft-colours-8bit-gouraud-orthographic"}
 SLOW = set(CASES) - DEFAULT
 
@@ -267,8 +268,9 @@ def test_soft_textures_match_reference(tmp_path, case):
 def test_cases_are_not_vacuous(tmp_path):
     """What the cases rely on shows in the reference: the texture changes the image; the
     seam's vertices are shared (one v, two vt), and its two vt are not blended (a sphere
-    whose wrapping corners keep u = 0 looks different); the tiny textures' coordinates
-    reach beyond [0, 1], where only the clamp decides."""
+    whose wrapping corners keep u = 0 looks different); splitting the seam's vertices (so
+    that their computed normals see one side's faces only) changes the image; the tiny
+    textures' coordinates reach beyond [0, 1], where only the clamp decides."""
     scene = _build(tmp_path, "diffuse-png-phong-perspective")
     textured = render_hard(scene, tmp_path)
     plain = render_hard(dict(scene, objects=[dict(scene["objects"][0], material=material(
@@ -283,6 +285,15 @@ def test_cases_are_not_vacuous(tmp_path):
     # the seam's vertices are shared (two vt, one v): the OBJ has fewer v than distinct corners
     assert len(vertices) < len({(int(v), *map(float, t))
                                 for v, t in zip(faces.ravel(), uv.reshape(-1, 2))})
+    split_faces, split_vertices, copies = faces.copy(), list(vertices), {}
+    for face, corner in zip(*np.nonzero(uv[..., 0] == 1.0)):
+        copies.setdefault(faces[face, corner], len(split_vertices) + len(copies))
+        split_faces[face, corner] = copies[faces[face, corner]]
+    split_vertices += [vertices[v] for v in copies]
+    write_obj_uv(tmp_path / "sphere.obj", np.asarray(split_vertices), split_faces, uv)
+    with pytest.raises(AssertionError):
+        assert_matches_reference(render_hard(scene, tmp_path), textured, tolerance=1e-3,
+                                 max_fraction=0.01, median_max=1e-5)
     uv = planar_uv(*grid_plane(2.0, 4), scale=(0.75, 0.75))
     assert uv.min() == pytest.approx(-0.25) and uv.max() == pytest.approx(1.25)
 
