@@ -163,10 +163,71 @@ def _grazing_case(folder, *, shading="phong", raster=None, camera=None):
                       shading=shading, ambient_light=0.4, raster=raster or {"mode": "hard"})
 
 
+def _mixed_case(folder, *, shading, camera, raster=None):
+    """A textured sphere (OBJ vt, PNG on diffuse) beside a vertex-coloured one (8-bit PLY,
+    on diffuse and specular) and the untextured square: three kinds of material at once."""
+    vertices, faces, uv = seam_sphere(6, 10)
+    write_obj_uv(folder / "left.obj", vertices * 0.6 + [-0.7, 0.1, 0.0], faces, uv)
+    write_texture(folder / "diffuse.png", _checker(4, 8, (230, 60, 40), (40, 120, 220))
+                  .astype(np.uint8))
+    vertices, faces, colours = coloured_sphere(True)
+    write_ply(folder / "right.ply", vertices * 0.6 + [0.7, -0.1, 0.2], faces, colors=colours)
+    _write_back(folder)
+    objects = [("left.obj", material(diffuse={"texture": "diffuse.png"})),
+               ("right.ply", material(diffuse={"vertex_colors": True},
+                                      specular={"vertex_colors": True}, shininess=30.0)),
+               BACK]
+    return scene_dict(objects, width=40, height=32, camera=camera, lights=LIGHTS,
+                      shading=shading, ambient_light=0.3, raster=raster or {"mode": "hard"})
+
+
+def _channels_case(folder, *, shading, camera, raster=None):
+    """A grey (one-channel) EXR on diffuse, read as grey RGB, and an RGBA PNG on specular
+    whose alpha varies: the stored colour is used (not multiplied by alpha), alpha dropped."""
+    vertices, faces, uv = seam_sphere()
+    write_obj_uv(folder / "sphere.obj", vertices, faces, uv)
+    write_texture(folder / "grey.exr", _checker(4, 8, [0.8] * 3, [0.2] * 3)[..., :1])
+    rgba = np.concatenate([_checker(4, 8, (250, 200, 150), (30, 60, 90)),
+                           _checker(4, 8, [40], [255], cell=2)], -1)
+    write_texture(folder / "rgba.png", rgba.astype(np.uint8))
+    mat = material(diffuse={"texture": "grey.exr"}, specular={"texture": "rgba.png"})
+    return scene_dict([("sphere.obj", mat)], width=40, height=32, camera=camera,
+                      lights=LIGHTS, shading=shading, ambient_light=0.3,
+                      raster=raster or {"mode": "hard"})
+
+
+def _floor_case(folder, *, shading, camera=None, raster=None, extensions=False):
+    """A checker floor that reaches behind the eye (clipped at the near plane: clipping
+    changes what is drawn, never how it is shaded). With ``extensions``: a textured sphere
+    on it casting a shadow, supersampling 2, the Blinn lobe on the floor."""
+    plane = grid_plane(20.0, 4)
+    write_obj_uv(folder / "floor.obj", *transformed(plane, rotation([1, 0, 0], -90),
+                                                    (0.0, -0.8, 0.0)),
+                 planar_uv(*plane, scale=(0.05, 0.05)))
+    write_texture(folder / "floor.exr", _checker(8, 8, [0.9, 0.8, 0.1], [0.05, 0.1, 0.6]))
+    floor = material(diffuse={"texture": "floor.exr"}, ambient={"texture": "floor.exr"},
+                     specular=0.3)
+    objects = [("floor.obj", floor)]
+    top = {}
+    if extensions:
+        floor["specular_model"] = "blinn"
+        vertices, faces, uv = seam_sphere(6, 10)
+        write_obj_uv(folder / "sphere.obj", vertices * 0.7 + [0.0, -0.1, 0.0], faces, uv)
+        write_texture(folder / "diffuse.png", _checker(4, 8, (230, 60, 40), (40, 120, 220))
+                      .astype(np.uint8))
+        objects.append(("sphere.obj", material(diffuse={"texture": "diffuse.png"})))
+        top["shadows"] = {}
+        raster = dict(raster or {"mode": "hard"}, supersampling=2)
+    return scene_dict(objects, width=40, height=32, camera=camera or PERSPECTIVE,
+                      lights=LIGHTS, shading=shading, ambient_light=0.3,
+                      raster=raster or {"mode": "hard"}, **top)
+
+
 def _build(folder, case):
     kind, kwargs = CASES[case]
     return {"sphere": _sphere_case, "tiny": _tiny_case, "colours": _colours_case,
-            "ply-uv": _ply_uv_case, "grazing": _grazing_case}[kind](folder, **kwargs)
+            "ply-uv": _ply_uv_case, "grazing": _grazing_case, "mixed": _mixed_case,
+            "channels": _channels_case, "floor": _floor_case}[kind](folder, **kwargs)
 
 
 CASES = {
@@ -205,6 +266,14 @@ CASES = {
     "ply-uv-phong-perspective": ("ply-uv", dict(shading="phong", camera=PERSPECTIVE)),
     "grazing-checker-phong": ("grazing", dict(shading="phong")),
     "grazing-checker-gouraud": ("grazing", dict(shading="gouraud")),
+    "mixed-phong-perspective": ("mixed", dict(shading="phong", camera=PERSPECTIVE)),
+    "mixed-gouraud-orthographic": ("mixed", dict(shading="gouraud", camera=ORTHOGRAPHIC)),
+    "grey-exr-rgba-png-phong-perspective": ("channels", dict(shading="phong",
+                                                             camera=PERSPECTIVE)),
+    "floor-behind-eye-phong": ("floor", dict(shading="phong")),
+    "floor-behind-eye-gouraud": ("floor", dict(shading="gouraud")),
+    "floor-shadows-supersampling-blinn-phong": ("floor", dict(shading="phong",
+                                                              extensions=True)),
     # soft mode
     "soft-diffuse-png-phong-perspective": ("sphere", dict(
         textures={"diffuse": "diffuse.png"}, shading="phong", camera=PERSPECTIVE,
@@ -220,6 +289,9 @@ CASES = {
     "soft-colours-float-phong-perspective": ("colours", dict(
         eight_bit=False, shading="phong", camera=PERSPECTIVE, raster=SOFT)),
     "soft-grazing-checker-phong": ("grazing", dict(shading="phong", raster=SOFT)),
+    "soft-mixed-flat-perspective": ("mixed", dict(shading="flat", camera=PERSPECTIVE,
+                                                  raster=SOFT)),
+    "soft-floor-behind-eye-phong": ("floor", dict(shading="phong", raster=SOFT)),
 }
 #: the default run (each a few seconds, mostly compiling) covers each material name, PNG and
 #: EXR, each shading mode and projection, the seam, the clamp, both PLY colour kinds and
@@ -228,7 +300,7 @@ CASES = {
 DEFAULT = {"diffuse-png-phong-perspective", "all-four-gouraud-perspective",
            "diffuse-png-flat-perspective", "tiny-2x3-phong-orthographic",
            "colours-8bit-gouraud-orthographic", "colours-float-phong-orthographic",
-           "grazing-checker-phong",
+           "grazing-checker-phong", "mixed-phong-perspective",
            "soft-grazing-checker-phong", "soft-colours-8bit-gouraud-orthographic"}
 SLOW = set(CASES) - DEFAULT
 
