@@ -163,15 +163,17 @@ def _grazing_case(folder, *, shading="phong", raster=None, camera=None):
                       shading=shading, ambient_light=0.4, raster=raster or {"mode": "hard"})
 
 
-def _mixed_case(folder, *, shading, camera, raster=None):
-    """A textured sphere (OBJ vt, PNG on diffuse) beside a vertex-coloured one (8-bit PLY,
-    on diffuse and specular) and the untextured square: three kinds of material at once."""
+def _mixed_case(folder, *, shading, camera, raster=None, eight_bit=True):
+    """A textured sphere (OBJ vt, PNG on diffuse) beside a vertex-coloured one (8-bit binary
+    or float ASCII PLY, on diffuse and specular) and the untextured square: three kinds of
+    material at once."""
     vertices, faces, uv = seam_sphere(6, 10)
     write_obj_uv(folder / "left.obj", vertices * 0.6 + [-0.7, 0.1, 0.0], faces, uv)
     write_texture(folder / "diffuse.png", _checker(4, 8, (230, 60, 40), (40, 120, 220))
                   .astype(np.uint8))
-    vertices, faces, colours = coloured_sphere(True)
-    write_ply(folder / "right.ply", vertices * 0.6 + [0.7, -0.1, 0.2], faces, colors=colours)
+    vertices, faces, colours = coloured_sphere(eight_bit)
+    write_ply(folder / "right.ply", vertices * 0.6 + [0.7, -0.1, 0.2], faces, colors=colours,
+              binary=eight_bit)
     _write_back(folder)
     objects = [("left.obj", material(diffuse={"texture": "diffuse.png"})),
                ("right.ply", material(diffuse={"vertex_colors": True},
@@ -268,6 +270,8 @@ CASES = {
     "grazing-checker-gouraud": ("grazing", dict(shading="gouraud")),
     "mixed-phong-perspective": ("mixed", dict(shading="phong", camera=PERSPECTIVE)),
     "mixed-gouraud-orthographic": ("mixed", dict(shading="gouraud", camera=ORTHOGRAPHIC)),
+    "mixed-float-flat-orthographic": ("mixed", dict(shading="flat", camera=ORTHOGRAPHIC,
+                                                    eight_bit=False)),
     "grey-exr-rgba-png-phong-perspective": ("channels", dict(shading="phong",
                                                              camera=PERSPECTIVE)),
     "floor-behind-eye-phong": ("floor", dict(shading="phong")),
@@ -293,15 +297,14 @@ CASES = {
                                                   raster=SOFT)),
     "soft-floor-behind-eye-phong": ("floor", dict(shading="phong", raster=SOFT)),
 }
-#: the default run (each a few seconds, mostly compiling) covers each material name, PNG and
-#: EXR, each shading mode and projection, the seam, the clamp, both PLY colour kinds and
-#: perspective correctness in hard mode, and perspective correctness and vertex colours in
-#: soft mode; the rest of the matrix runs in the slow step
+#: the default run: six scenes (each 4-10 s cold, mostly compiling) that cover each material
+#: name, PNG and EXR, each shading mode and projection, the seam, 8-bit (in the loaded-scene
+#: test) and float PLY colours mixed with textures, and perspective correctness in hard and
+#: soft mode; the hand-derived square covers the clamp and the texel orientation. The rest
+#: of the matrix runs in the slow step.
 DEFAULT = {"diffuse-png-phong-perspective", "all-four-gouraud-perspective",
-           "diffuse-png-flat-perspective", "tiny-2x3-phong-orthographic",
-           "colours-8bit-gouraud-orthographic", "colours-float-phong-orthographic",
-           "grazing-checker-phong", "mixed-phong-perspective",
-           "soft-grazing-checker-phong", "soft-colours-8bit-gouraud-orthographic"}
+           "mixed-float-flat-orthographic", "grazing-checker-phong",
+           "soft-grazing-checker-phong"}
 SLOW = set(CASES) - DEFAULT
 
 
@@ -455,6 +458,7 @@ def test_hand_derived_square_png_is_decoded_from_srgb(tmp_path):
                                + 0.4375 * mid, rtol=1e-5)
 
 
+@pytest.mark.slow  # a soft compile of its own (~10 s cold); soft mode is in the default run
 def test_hand_derived_square_soft_interior(tmp_path):
     """Soft mode at tiny sigma and gamma: interior pixels are the same texture values."""
     write_texture(tmp_path / "t.exr", HAND_TEXELS)
