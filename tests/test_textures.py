@@ -340,6 +340,29 @@ def test_soft_textures_match_reference(tmp_path, case):
     assert np.median(np.abs(image - reference)) < 1e-6
 
 
+@pytest.mark.slow  # float64 compiles of their own (~5 s each cold)
+@pytest.mark.parametrize("case", [
+    "grazing-checker-phong", "tiny-2x3-gouraud-perspective", "colours-8bit-gouraud-orthographic",
+    "soft-grazing-checker-phong",
+    pytest.param("diffuse-png-phong-perspective", marks=pytest.mark.xfail(
+        strict=True, reason="PNG texels are decoded to float32 (images.read_image), so even "
+        "with jax_enable_x64 they differ from the float64 decode by ~1e-7"))])
+def test_textures_match_reference_in_float64(tmp_path, x64, case):
+    """With jax_enable_x64 the renderer agrees with the float64 reference to rounding (as in
+    test_hard_vs_reference.py: at most 1% of pixels, those on an edge, off by 1e-9)."""
+    scene = _build(tmp_path, case)
+    path = write_scene(tmp_path, scene, {})
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    assert image.dtype == np.float64
+    if case.startswith("soft-"):
+        reference, ties = render_soft(scene, tmp_path, return_ties=True)
+        image, reference = image[~ties], reference[~ties]
+    else:
+        reference = render_hard(scene, tmp_path)
+    assert_matches_reference(image, reference, tolerance=1e-9, max_fraction=0.01,
+                             median_max=1e-12)
+
+
 def test_cases_are_not_vacuous(tmp_path):
     """What the cases rely on shows in the reference: the texture changes the image; the
     seam's vertices are shared (one v, two vt), and its two vt are not blended (a sphere
@@ -554,6 +577,42 @@ def test_texel_gradients_match_finite_differences(tmp_path, x64, mode):
         np.testing.assert_allclose(autodiff, finite, rtol=1e-4, atol=1e-9, err_msg=name)
         # not vacuous: most texels are seen (the plane fills most of the view)
         assert (np.abs(finite) > 1e-6).mean() > 0.5, name
+
+
+@pytest.mark.slow  # compiling the float64 gradient takes 10-30 s; in .ci/run's slow step
+@pytest.mark.parametrize("mode", ["hard", "soft"])
+def test_vertex_colour_gradients_match_finite_differences(tmp_path, x64, mode):
+    """jax.grad with respect to every vertex colour of a small float PLY (on diffuse and
+    ambient), gouraud shading, against float64 central differences."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    vertices, faces = transformed(icosphere(0, 0.9), rotation([1, 1, 0], 25))  # 12 vertices
+    colours = np.random.default_rng(2).uniform(0.2, 0.8, (len(vertices), 3)).astype(np.float32)
+    write_ply(tmp_path / "sphere.ply", vertices, faces, colors=colours, binary=False)
+    raster = {"mode": "soft", "sigma": 1e-3, "gamma": 1e-2} if mode == "soft" else {"mode": "hard"}
+    scene = diffphong.load_scene(write_scene(tmp_path, scene_dict(
+        [("sphere.ply", material(diffuse={"vertex_colors": True},
+                                 ambient={"vertex_colors": True}))],
+        width=24, height=24, camera=PERSPECTIVE, shading="gouraud", raster=raster), {}))
+    weights = jnp.asarray(np.random.default_rng(5).uniform(0.5, 1.5, (24, 24, 3)))
+    loss = jax.jit(lambda s: jnp.mean(weights * diffphong.render(s)))
+    where = lambda s: s.objects[0].mesh.colors
+    autodiff = np.asarray(where(jax.grad(loss, allow_int=True)(scene)))
+    values = np.asarray(where(scene))
+    assert values.dtype == np.float64 and autodiff.shape == values.shape
+    finite = np.zeros_like(values)
+    step = 1e-5
+    for index in np.ndindex(values.shape):
+        shifted = []
+        for sign in (1, -1):
+            changed = values.copy()
+            changed[index] += sign * step
+            shifted.append(float(loss(eqx.tree_at(where, scene, jnp.asarray(changed)))))
+        finite[index] = (shifted[0] - shifted[1]) / (2 * step)
+    np.testing.assert_allclose(autodiff, finite, rtol=1e-4, atol=1e-9)
+    assert (np.abs(finite) > 1e-6).mean() > 0.3  # the front half of the vertices is seen
 
 
 # --------------------------------------------------------------------------- loader errors
