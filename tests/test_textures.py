@@ -413,6 +413,87 @@ def test_screen_space_interpolation_would_fail(tmp_path):
     assert (np.abs(affine - soft).max(-1)[interior] > 0.05).mean() > 0.1
 
 
+# --------------------------------------------------------------------------- file variants
+
+
+def _quad_plane():
+    """A tilted 3x3 grid as quads (fanned by the loaders) with planar coordinates."""
+    flat, faces = grid_plane(2.0, 3)
+    quads = [[a, b, c, d] for (a, b, c), (_, _, d) in zip(faces[0::2], faces[1::2])]
+    vertices = transformed((flat, faces), rotation([1, 0.3, 0], -35))[0]
+    return vertices, quads, flat[:, :2] * 0.5 + 0.5  # uv per vertex
+
+
+def _compare_hard(folder, scene):
+    path = write_scene(folder, scene, {})
+    image = np.asarray(diffphong.render(diffphong.load_scene(path)))
+    assert_matches_reference(image, render_hard(scene, folder), tolerance=1e-3,
+                             max_fraction=0.01, median_max=1e-5)
+
+
+@pytest.mark.slow  # one compile (~5 s cold) for all: the textures share a shape
+@pytest.mark.parametrize("file_name", ["t.png", "t.jpg", "t.exr", "t.tif", "t8.tif", "t.hdr",
+                                       "shininess.png"])
+def test_texture_file_kinds(tmp_path, file_name):
+    """The page's file kinds: PNG and JPEG decoded from sRGB, EXR, HDR and TIFF (float or
+    8-bit) linear, and a PNG shininess map as stored; on an OBJ of quads whose faces give
+    negative vt indices and vt with a third value."""
+    vertices, quads, uv = _quad_plane()
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in vertices.tolist()]
+    for quad in quads:
+        lines += [f"vt {float(uv[c, 0])!r} {float(uv[c, 1])!r} 0.0" for c in quad]
+        lines.append("f " + " ".join(f"{c + 1}/{k - 4}" for k, c in enumerate(quad)))
+    (tmp_path / "quads.obj").write_text("\n".join(lines) + "\n")
+    rng = np.random.default_rng(4)
+    eight_bit = file_name.endswith((".png", ".jpg")) or file_name == "t8.tif"
+    texels = (rng.integers(30, 256, (8, 8, 3)).astype(np.uint8) if eight_bit
+              else rng.uniform(0.0, 2.0 if file_name.endswith(".hdr") else 1.0, (8, 8, 3)))
+    write_texture(tmp_path / file_name, texels)
+    key = "shininess" if file_name.startswith("shininess") else "diffuse"
+    mat = material(specular=0.8, **{key: {"texture": file_name}})
+    _compare_hard(tmp_path, scene_dict([("quads.obj", mat)], width=32, height=24,
+                                       camera=PERSPECTIVE, lights=LIGHTS))
+
+
+def _ply_text(properties, rows, polygons):
+    header = ["ply", "format ascii 1.0", f"element vertex {len(rows)}"]
+    header += [f"property {kind} {name}" for kind, name in properties]
+    header += [f"element face {len(polygons)}", "property list uchar int vertex_index",
+               "end_header"]
+    return "\n".join(header + [" ".join(map(str, row)) for row in rows]
+                     + [f"{len(p)} " + " ".join(map(str, p)) for p in polygons]) + "\n"
+
+
+@pytest.mark.slow  # a compile per variant (~5 s cold each)
+@pytest.mark.parametrize("variant", ["uchar-rgba", "double-rgb", "quads-texture_u"])
+def test_ply_variants(tmp_path, variant):
+    """ASCII PLYs as other tools write them (`vertex_index` lists): uchar red green blue with
+    an alpha (ignored), double colours (linear), quads with texture_u texture_v."""
+    xyz = [("float", "x"), ("float", "y"), ("float", "z")]
+    rng = np.random.default_rng(9)
+    if variant == "quads-texture_u":
+        vertices, polygons, uv = _quad_plane()
+        rows = [[*map(float, np.float32(p)), *map(float, np.float32(t))]
+                for p, t in zip(vertices, uv)]
+        properties = xyz + [("float", "texture_u"), ("float", "texture_v")]
+        write_texture(tmp_path / "t.exr", rng.uniform(0.1, 0.9, (3, 4, 3)))
+        mat = material(diffuse={"texture": "t.exr"})
+    else:
+        vertices, polygons = transformed(icosphere(1, 0.9), rotation([1, 1, 0], 25))
+        polygons = polygons.tolist()
+        if variant == "uchar-rgba":
+            colours = rng.integers(0, 256, (len(vertices), 4)).tolist()
+            properties = xyz + [("uchar", c) for c in ("red", "green", "blue", "alpha")]
+        else:
+            colours = rng.uniform(0.0, 1.0, (len(vertices), 3)).tolist()
+            properties = xyz + [("double", c) for c in ("red", "green", "blue")]
+        rows = [[*map(float, np.float32(p)), *c] for p, c in zip(vertices, colours)]
+        mat = material(diffuse={"vertex_colors": True})
+    (tmp_path / "mesh.ply").write_text(_ply_text(properties, rows, polygons))
+    _compare_hard(tmp_path, scene_dict([("mesh.ply", mat)], width=32, height=24,
+                                       camera=PERSPECTIVE, lights=LIGHTS))
+
+
 # --------------------------------------------------------------------------- by hand
 
 #: 2x2 texels, row 0 the top row of the file: top-left red, top-right green,
