@@ -1,8 +1,9 @@
 """A brute-force NumPy (float64) renderer written from shared/SCENE_FORMAT.md: the test oracle.
 
 It shares no code with ``diffphong`` on purpose (it parses OBJ and PLY itself, decodes sRGB
-itself and applies the page's defaults itself; images are read through OpenImageIO), so that a bug can only hide if both sides make it independently. It is
-slow by design: every pixel tests every face.
+itself and applies the page's defaults itself; images are read through OpenImageIO), so that
+a bug can only hide if both sides make it independently. It is slow by design: every pixel
+tests every face.
 
 - ``render_hard``: rays through pixel centres, Moller-Trumbore against every face, depth
   window [near, far] and back-face culling applied per hit, nearest hit wins.

@@ -3,21 +3,28 @@ reference (tests/reference.py, written from the page, sharing no code with diffp
 
 - Hard mode, with test_hard_vs_reference.py's criterion: at most 1% of pixels off by more
   than 1e-3, median under 1e-5. Soft mode, with test_soft_vs_reference.py's: median under
-  1e-6 and every pixel but the K-nearest ties within 1e-4.
+  1e-6 and every pixel but the K-nearest ties within 1e-4. In float64 (slow): 1e-9.
 - Cases: a texture on each of ambient, diffuse, specular and shininess; PNG (sRGB) and EXR
   (linear); a UV seam on a sphere whose vertex normals are computed (one vertex, two vt: the
   seam must neither split the normals nor blend across); 1x1 and 2x3 textures with
   coordinates outside [0, 1] (the clamp); vertex colours from an 8-bit binary PLY and a
-  float ASCII PLY; texture coordinates from a PLY; a checker plane seen at a grazing angle,
+  float ASCII PLY; texture coordinates from a PLY; textures, vertex colours and constants
+  in one scene; grey and RGBA textures; a textured floor clipped at the near plane; textures
+  with shadows, supersampling and the Blinn lobe; a checker plane seen at a grazing angle,
   which screen-space (affine) interpolation of the coordinates fails (checked on the
-  reference itself); phong, gouraud and flat; perspective and orthographic.
-- A hand-derived case: an orthographic view of a unit square, ambient only, 2x2 texture.
-- Gradients with respect to every texel of 4x4 textures (diffuse, shininess) against
-  float64 central differences, hard and soft.
+  reference itself); phong, gouraud and flat; perspective and orthographic. Every file kind
+  the page names, and PLYs as other tools write them (slow).
+- A hand-derived case: an orthographic view of a unit square, ambient only, 2x2 texture
+  (EXR, and PNG with its sRGB decode written out).
+- The loaded scene's leaves: texels (row 0 the file's top row), uv per corner, colours.
+- Gradients (slow) with respect to every texel of 4x4 textures (diffuse, shininess) and
+  every vertex colour of a small PLY, against float64 central differences, hard and soft.
 - Loader errors, each one DiffphongError naming the file and the field.
+
+The default run holds six renders (about 55 s cold, 25 s warm, on 2 cores); the rest of
+the matrix is marked slow.
 """
 
-import math
 import re
 
 import numpy as np
