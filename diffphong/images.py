@@ -54,8 +54,10 @@ def _extension(path: str | os.PathLike) -> str:
     return extension
 
 
-def read_image(path: str | os.PathLike, decode_srgb: bool = True) -> np.ndarray:
-    """Read an image file as linear RGB, a float32 array of shape (H, W, 3).
+def read_image(path: str | os.PathLike, decode_srgb: bool = True,
+               dtype=np.float32) -> np.ndarray:
+    """Read an image file as linear RGB, an array of shape (H, W, 3) (float32, or `dtype`:
+    textures are read in float64, so that 8-bit codes decode exactly in float64 renders).
 
     `decode_srgb=False` returns PNG and JPEG values as stored (in [0, 1]), for maps that are
     not colours (a shininess texture). Grey images are expanded to three channels and an alpha channel is dropped.
@@ -79,15 +81,20 @@ def read_image(path: str | os.PathLike, decode_srgb: bool = True) -> np.ndarray:
             raise DiffphongError(
                 f"{name}: image is a volume or deep image; only flat 2D images are read"
             )
-        pixels = image_input.read_image(format="float")
+        if np.dtype(dtype) == np.float64:  # integer codes divided in float64, exactly
+            pixels = image_input.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
+        else:
+            pixels = image_input.read_image(format="float")
         if pixels is None:
             raise DiffphongError(f"{name}: cannot read image: {image_input.geterror()}")
+        if np.issubdtype(pixels.dtype, np.integer):
+            pixels = pixels / float(np.iinfo(pixels.dtype).max)
     finally:
         image_input.close()
-    rgb = _to_rgb(name, np.asarray(pixels, dtype=np.float32), spec.alpha_channel)
+    rgb = _to_rgb(name, np.asarray(pixels, dtype=dtype), spec.alpha_channel)
     if decode_srgb and extension in SRGB_EXTENSIONS:
         rgb = srgb_decode(rgb)
-    return np.ascontiguousarray(rgb, dtype=np.float32)
+    return np.ascontiguousarray(rgb, dtype=dtype)
 
 
 def _to_rgb(name: str, pixels: np.ndarray, alpha_channel: int) -> np.ndarray:

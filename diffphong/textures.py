@@ -98,7 +98,7 @@ def read_texture(path: str, linear: bool) -> np.ndarray:
     unless `linear` (a shininess map is read as stored)."""
     from .images import read_image
 
-    return read_image(path, decode_srgb=not linear)
+    return read_image(path, decode_srgb=not linear, dtype=np.float64)
 
 
 def material_value(f: Fields, value, field: str, key: str, base: str, mesh) -> object:

@@ -350,10 +350,7 @@ def test_soft_textures_match_reference(tmp_path, case):
 @pytest.mark.slow  # float64 compiles of their own (~5 s each cold)
 @pytest.mark.parametrize("case", [
     "grazing-checker-phong", "tiny-2x3-gouraud-perspective", "colours-8bit-gouraud-orthographic",
-    "soft-grazing-checker-phong",
-    pytest.param("diffuse-png-phong-perspective", marks=pytest.mark.xfail(
-        strict=True, reason="PNG texels are decoded to float32 (images.read_image), so even "
-        "with jax_enable_x64 they differ from the float64 decode by ~1e-7"))])
+    "soft-grazing-checker-phong", "diffuse-png-phong-perspective"])
 def test_textures_match_reference_in_float64(tmp_path, x64, case):
     """With jax_enable_x64 the renderer agrees with the float64 reference to rounding (as in
     test_hard_vs_reference.py: at most 1% of pixels, those on an edge, off by 1e-9)."""
