@@ -13,6 +13,8 @@ fitter's standard errors (a triple or a number per object / light, a list where 
 
 from __future__ import annotations
 
+import os
+
 import dataclasses
 import math
 from typing import Any, NamedTuple
@@ -266,6 +268,10 @@ def _leaf_getters(scene: Scene, name: str):
 
 
 def _plain(x):
+    from diffphong import Texture
+
+    if isinstance(x, Texture):  # a texture's truth is its file (written beside the scene)
+        return {"texture": os.path.basename(x.path)}
     value = np.asarray(x, dtype=np.float64)
     return float(value) if value.ndim == 0 else [float(v) for v in value]
 
@@ -290,9 +296,20 @@ def perturb_scene(scene: Scene, names, rng, low: float = 0.3, high: float = 0.5)
     if not 0.0 <= low <= high:
         raise DiffphongError(f"perturbation: [{low}, {high}] is not allowed; "
                              "0 <= low <= high is needed")
+    from diffphong import Texture
+
     rng = rng_from_seed(rng)
     for name in names:
         for get in _leaf_getters(scene, name):
+            if isinstance(get(scene), Texture):  # a uniform start: the mean, perturbed
+                texels = get(scene).texels
+                mean = np.mean(np.asarray(texels, np.float64), axis=(0, 1))
+                r = rng.uniform(low, high, mean.shape)
+                mean = np.where(rng.random(mean.shape) < 0.5, mean * (1 + r), mean / (1 + r))
+                new = np.broadcast_to(mean, texels.shape)
+                scene = eqx.tree_at(lambda s: get(s).texels, scene,
+                                    jnp.asarray(new, dtype=texels.dtype))
+                continue
             value = np.asarray(get(scene), dtype=np.float64)
             r = rng.uniform(low, high, value.shape)
             if name == "light_position":

@@ -55,3 +55,59 @@ def sphere_uv(vertices, faces) -> np.ndarray:
     mean_u = np.nanmean(np.where(pole, np.nan, u), axis=1)
     u = np.where(pole, mean_u[:, None], u)
     return np.stack([u, 1.0 - polar / np.pi], -1)
+
+
+#: the textured ball's truth (`textured_ball`): light, specular, shininess
+BALL_LIGHT = (2.0, 3.0, 2.5)
+BALL_SPECULAR = 0.25
+BALL_SHININESS = 30.0
+#: and the start a fit begins from: the light 0.6 away (15% of its distance), the
+#: specular coefficient and the exponent a third off, the texture uniform grey
+BALL_START = {"light": (2.4, 2.6, 2.8), "specular": 0.15, "shininess": 20.0, "diffuse": 0.5}
+
+
+def textured_ball(folder, *, size: int = 256, texture_size: int = 64, views: int = 4,
+                  seed: int = 1, start: dict | None = None):
+    """The texture fit's canonical problem (issue: 64 x 64 texels, specular, shininess and the
+    light from 4 views at 256 x 256): a latitude-longitude ball with a smooth-noise diffuse
+    texture, seen from `views` cameras around it, lit by one point light. Writes ball.obj,
+    albedo.exr (the truth), start.exr, truth_<k>.json and start_<k>.json into `folder`;
+    returns (truth scene dicts, start scene dicts, the truth texels)."""
+    import json
+    import os
+
+    from diffphong.atomic import atomic_write_json
+    from diffphong.images import write_image
+    from diffphong.mesh import save_obj
+
+    from .meshes import uv_sphere
+
+    start = {**BALL_START, **(start or {})}
+    vertices, faces = uv_sphere(48, 96)
+    save_obj(os.path.join(folder, "ball.obj"), vertices, faces,
+             normals=vertices / np.linalg.norm(vertices, axis=1, keepdims=True),
+             uv=sphere_uv(vertices, faces))
+    texels = smooth_noise(texture_size, seed=seed)
+    write_image(os.path.join(folder, "albedo.exr"), texels)
+    write_image(os.path.join(folder, "start.exr"), np.full_like(texels, start["diffuse"]))
+    truths, starts = [], []
+    for k in range(views):
+        angle = 2 * np.pi * k / views
+        scene = {
+            "image": {"width": size, "height": size},
+            "camera": {"eye": [3.2 * np.sin(angle), 0.8, 3.2 * np.cos(angle)],
+                       "target": [0.0, 0.0, 0.0], "fov_y_deg": 40.0},
+            "ambient_light": 0.05, "attenuation_k": 1.0,
+            "lights": [{"position": list(BALL_LIGHT), "intensity": 12.0}],
+            "objects": [{"mesh": "ball.obj", "material": {
+                "ambient": 0.2, "diffuse": {"texture": "albedo.exr"},
+                "specular": BALL_SPECULAR, "shininess": BALL_SHININESS}}]}
+        begin = json.loads(json.dumps(scene))
+        begin["lights"][0]["position"] = list(start["light"])
+        begin["objects"][0]["material"].update({"diffuse": {"texture": "start.exr"},
+                                                "specular": start["specular"],
+                                                "shininess": start["shininess"]})
+        for name, data, out in (("truth", scene, truths), ("start", begin, starts)):
+            atomic_write_json(os.path.join(folder, f"{name}_{k}.json"), data)
+            out.append(data)
+    return truths, starts, texels

@@ -475,10 +475,12 @@ def scene_to_dict(scene: Scene, folder: str | None = None,
     return data
 
 
-def save_scene(scene: Scene, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> None:
+def save_scene(scene: Scene, path: str | os.PathLike, extra: dict[str, Any] | None = None,
+               name_as: str | os.PathLike | None = None) -> None:
     """Writes `scene` as a scene file (atomically); `extra` adds top-level sections (e.g. "fit").
     Its textures are written beside it as linear EXR files (`<stem>.objects<i>.<key>.exr`),
-    so that fitted texels are kept exactly as they are."""
+    so that fitted texels are kept exactly as they are; `name_as`: the scene file's final
+    path, where `path` is a temporary one that will be renamed to it."""
     from .atomic import atomic_write_json
     from .textures import write_texture
 
@@ -488,7 +490,8 @@ def save_scene(scene: Scene, path: str | os.PathLike, extra: dict[str, Any] | No
         for key in TEXTURE_KEYS:
             value = getattr(obj.material, key)
             if isinstance(value, Texture):
-                texture_paths[(index, key)] = texture_file_name(path, index, key)
+                texture_paths[(index, key)] = texture_file_name(
+                    os.fspath(name_as) if name_as is not None else path, index, key)
                 write_texture(texture_paths[(index, key)], value)
     data = scene_to_dict(scene, os.path.dirname(os.path.abspath(path)), texture_paths)
     if extra:

@@ -118,6 +118,11 @@ def synth(p):
     p.add_argument("--detail", type=int, default=3,
                    help="mesh detail (icosphere subdivisions; default 3, 1280 faces)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--textured", nargs="?", const="noise", choices=("noise", "checkers"),
+                   help="give each object a procedural diffuse texture and spherical texture "
+                   "coordinates: smooth noise (the default kind) or checkers")
+    p.add_argument("--texture-size", type=int, default=64,
+                   help="texels per side of --textured's textures (default 64)")
 
 
 def gradcheck(p):

@@ -227,7 +227,7 @@ def to_theta(layout: Layout, scene: Scene):
 
 
 def _log_mask(layout: Layout) -> np.ndarray:
-    return np.concatenate([np.full(u.size, u.log) for u in layout.units])
+    return np.concatenate([np.full(u.size, u.log) for u in layout.units] + [np.zeros(0, bool)])
 
 
 def constrained(layout: Layout, theta):

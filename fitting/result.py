@@ -90,9 +90,14 @@ class FitResult:
     def report(self) -> dict[str, Any]:
         """The JSON-safe "fit" section: standard errors ("unidentifiable" for flagged
         parameters), iterations, residual, times, solver, result, identifiability, values."""
+        textures = set(self.unseen or {})
         return _json({
-            "standard_errors": self.standard_errors,
-            "values": {k: v for k, v in self.values.items()},
+            # a texture's texels and standard errors are images, written as files by the
+            # command line (`diffphong fit`); here, their summary
+            "standard_errors": {k: (_texture_summary(v, self.unseen[k]) if k in textures else v)
+                                for k, v in self.standard_errors.items()},
+            "values": {k: ({"shape": list(np.shape(v))} if k in textures else v)
+                       for k, v in self.values.items()},
             "iterations": int(self.iterations),
             **({"coarse_iterations": int(self.coarse_iterations)} if self.coarse_iterations
                else {}),
@@ -108,6 +113,13 @@ class FitResult:
                {"unseen_texels": {k: int(np.sum(v)) for k, v in self.unseen.items()}}),
             **({} if self.programs is None else {"programs": self.programs}),
         })
+
+
+def _texture_summary(se: np.ndarray, unseen: np.ndarray) -> dict[str, Any]:
+    seen = ~np.asarray(unseen)
+    return {"shape": list(np.shape(se)), "seen": int(seen.sum()),
+            "unseen": int((~seen).sum()),
+            "median": float(np.median(se[seen])) if seen.any() else float("nan")}
 
 
 def grouped_errors(layout, se: np.ndarray, flagged: np.ndarray) -> dict[str, Any]:

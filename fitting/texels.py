@@ -19,8 +19,10 @@ Standard errors are the delta method's, as for the other fits (`fitting.uncertai
 cov = sigma^2 (J^T J)^-1 with sigma^2 = sum(r^2) / (n - p). A texel's variance is the
 diagonal of the inverse of its stencil (Takahashi's recurrence on the banded factor) plus
 the share that the global numbers' uncertainty adds through the Schur complement. A texel
-that no weighted pixel samples carries no information: it keeps its start value, is
-reported in `FitResult.unseen` and has a NaN standard error; nothing is invented for it.
+that no weighted pixel samples carries no information, and one whose standard error is more
+than UNIDENTIFIED_RATIO times the median texel's (seen only grazing, at the terminator, by
+pixels sparser than the texels) next to none: both keep their start value, are reported in
+`FitResult.unseen` and have a NaN standard error; nothing is invented for them.
 """
 
 from __future__ import annotations
@@ -458,7 +460,7 @@ def _result(problem, scenes, units, layout, theta, texels, lin, cost, start_cost
     background = float(sum(float(v.background) for v in problem.views))
     sigma2 = (cost - background) / max(n_res - seen_numbers - layout.size, 1)
     s_inv = np.linalg.inv(s) if s.size else np.zeros((0, 0))
-    values, errors, unseen = {}, {}, {}
+    values, errors, unseen, weak = {}, {}, {}, 0
     for j, u in enumerate(units):
         var = np.stack([_inverse_diagonal(f.chol[j][c]) for c in range(u.shape[2])], -1)
         if layout.size:
@@ -467,8 +469,15 @@ def _result(problem, scenes, units, layout, theta, texels, lin, cost, start_cost
         seen = f.seen[j]
         if seen.any():
             seen = seen & (var <= UNIDENTIFIED_RATIO ** 2 * np.median(var[seen]))
+        weak += int((f.seen[j] & ~seen).sum())
         se = np.where(seen, np.sqrt(sigma2 * var), np.nan)
-        values[u.key] = np.asarray(texels[j], np.float64).reshape(u.shape)
+        # an unidentified texel keeps its start value: the data say (next to) nothing of it
+        start_texels = np.asarray(getattr(scenes[0].objects[u.index].material, u.field).texels,
+                                  np.float64).reshape(-1, u.shape[2])
+        kept = np.where(seen, np.asarray(texels[j], np.float64).reshape(-1, u.shape[2]),
+                        start_texels)
+        texels[j] = jnp.asarray(kept.reshape(u.shape), texels[j].dtype)
+        values[u.key] = kept.reshape(u.shape)
         errors[u.key] = se.reshape(u.shape)
         unseen[u.key] = ~seen.reshape(u.shape)
     if layout.size:
@@ -490,8 +499,8 @@ def _result(problem, scenes, units, layout, theta, texels, lin, cost, start_cost
         success=result == "successful", solver="lm-texels",
         wall_seconds=time.perf_counter() - start, compile_seconds=compile_seconds_since(t0),
         solve_seconds=solve_seconds,
-        identifiability={"unseen_texels": unseen_count, "seen_texel_numbers": seen_numbers,
-                         "unidentifiable": []},
+        identifiability={"unseen_texels": unseen_count, "unsampled_texels": unseen_count - weak,
+                         "weak_texels": weak, "unidentifiable": []},
         history=history, message="converged" if result == "successful" else
         f"stopped after max_steps={len(history)} steps without meeting the tolerances",
         theta=np.asarray(theta), labels=tuple(layout.labels()), covariance=cov,

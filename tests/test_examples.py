@@ -75,3 +75,11 @@ def test_light_from_shadow(tmp_path):
     r = run_example("light_from_shadow", tmp_path)
     assert r["error"] < 1e-2 * 2.9  # within 1% of the light's distance from the origin
     assert r["gain"] > 2.0  # the shadow shrinks the standard errors
+
+
+@pytest.mark.slow
+def test_recover_texture(tmp_path):
+    r = run_example("recover_texture", tmp_path)
+    assert r["relative_error"] <= 1e-3
+    assert 0.90 <= r["coverage"] <= 0.99
+    assert r["seen"] > 0

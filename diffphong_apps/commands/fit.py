@@ -41,6 +41,27 @@ def preview_image(targets, fitted):
     return np.concatenate(rows, axis=0).astype(np.float32)
 
 
+def _texture_outputs(result, output: str, report: dict):
+    """A texture fit's images beside the fitted scene: per free texture its standard errors
+    (linear EXR; infinite where unseen) and its unseen mask (PNG, white where no pixel determines
+    the texel); `report` is told their file names. (The fitted texels themselves are the
+    scene's texture, which save_scene writes.)"""
+    import numpy as np
+
+    out = []
+    stem = os.path.splitext(output)[0]
+    for key, unseen in (result.unseen or {}).items():
+        name = key.replace("[", "").replace("]", "")  # objects[0].diffuse -> objects0.diffuse
+        se_path, mask_path = f"{stem}.{name}.se.exr", f"{stem}.{name}.unseen.png"
+        se = np.asarray(result.standard_errors[key], np.float32)
+        out.append((key, se_path, np.where(np.asarray(unseen), np.inf, se)))
+        out.append((key, mask_path, np.asarray(unseen, np.float32)))
+        report["standard_errors"][key]["file"] = os.path.basename(se_path)
+        report["values"][key]["file"] = f"{os.path.basename(stem)}.{name}.exr"
+        report.setdefault("unseen_masks", {})[key] = os.path.basename(mask_path)
+    return out
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -108,11 +129,13 @@ def run(args) -> int:
         report["views"] = [{"scene": s, "target": t,
                             "residual": float(np.sqrt(np.mean((im - tg) ** 2)))}
                            for (s, t), im, tg in zip(views, images, targets)]
+    for key, path, image in _texture_outputs(result, args.output, report):
+        write_image(path, image)  # each written atomically, before the scene names them
     # Both files are written in full to temporaries first and renamed together at the end, so
     # an interrupted or failed write leaves neither (not a preview without its fitted scene).
     with atomic_path(args.output) as scene_tmp, atomic_path(preview) as preview_tmp:
         write_image(preview_tmp, preview_image(targets, images))
-        save_scene(fitted[0], scene_tmp, extra={"fit": report})
+        save_scene(fitted[0], scene_tmp, extra={"fit": report}, name_as=args.output)
     print(f"fit {result.result} after {result.iterations} steps ({result.solver}): residual "
           f"{result.residual:.3e} (start {result.start_residual:.3e}), {result.wall_seconds:.2f} s "
           f"({result.compile_seconds:.2f} s compiling) -> {args.output}, {preview}",

@@ -1,4 +1,5 @@
-"""`diffphong synth OUTDIR --count N --seed S [--size WxH] [--mesh KIND] [--lights A[-B]]`."""
+"""`diffphong synth OUTDIR --count N --seed S [--size WxH] [--mesh KIND] [--lights A[-B]]
+[--textured [noise|checkers]]`."""
 
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ def run(args) -> int:
                                  else SceneRanges().attenuation_k)
     start = time.perf_counter()
     index = write_dataset(args.outdir, args.count, args.seed, ranges, width=width,
-                          height=height, mesh_kind=args.mesh, progress=not args.quiet)
+                          height=height, mesh_kind=args.mesh, progress=not args.quiet,
+                          textured=args.textured, texture_size=args.texture_size)
     print(f"wrote {index['count']} scenes ({width}x{height}, seed {args.seed}) to "
           f"{args.outdir} in {time.perf_counter() - start:.1f} s; index: "
           f"{args.outdir}/index.json", file=sys.stderr)
