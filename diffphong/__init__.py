@@ -23,7 +23,7 @@ Importing it loads neither of them, and changes nothing process-wide.
   `keep_freed_memory`.
 """
 
-from . import caches
+from . import caches, textures
 from .binning import counted_capacities
 from .caches import clear_caches, enable_compile_cache
 from .camera import view_direction
@@ -47,7 +47,7 @@ from .textures import Texture, VertexColors
 __all__ = [
     "Attenuation", "Camera", "Capacities", "DiffphongError", "FREE_NAMES", "Fragments", "Geometry",
     "GradcheckReport", "Light", "Material", "Mesh", "Raster", "RasterStats", "Scene",
-    "SceneObject", "caches", "canonicalize", "capacity_key", "clear_caches",
+    "SceneObject", "caches", "textures", "canonicalize", "capacity_key", "clear_caches",
     "counted_capacities", "enable_compile_cache", "gradcheck", "grow_until_fits",
     "keep_freed_memory", "load_scene", "mesh_classes", "pad_scene", "phong", "rasterize", "rasterize_geometry",
     "read_image", "render", "render_with_capacities", "reserve_capacities", "safe_normalize",

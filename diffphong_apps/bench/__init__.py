@@ -26,6 +26,7 @@ FAMILIES = {
     "sizes": "sizes",
     "fit_target": "fit_target",
     "shadows": "shadows_family",
+    "textures": "textures_family",
 }
 
 
