@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 from .errors import DiffphongError
 from .render import rasterize, render
 from .scene import Scene
+from .textures import Texture, VertexColors
 
 #: leaves whose perturbation can change which faces a pixel selects (these get masks)
 _GEOMETRIC = re.compile(r"^(camera\.|objects\[\d+\]\.mesh\.vertices$|raster\.sigma$)")
@@ -148,8 +149,18 @@ def scene_parameters(scene: Scene, *, all_leaves: bool = False) -> list[Paramete
             out.append(Parameter(f"lights[{i}].{name}", lambda s, i=i, n=name: getattr(s.lights[i], n)))
     for i, obj in enumerate(scene.objects):
         for name in ("ambient", "diffuse", "specular", "shininess"):
+            value = getattr(obj.material, name)
+            if isinstance(value, VertexColors):  # the mesh's colours, below
+                continue
+            if isinstance(value, Texture):  # its texels (large: sampled like vertices)
+                out.append(Parameter(f"objects[{i}].material.{name}.texels",
+                                     lambda s, i=i, n=name: getattr(s.objects[i].material,
+                                                                    n).texels))
+                continue
             out.append(Parameter(f"objects[{i}].material.{name}",
                                  lambda s, i=i, n=name: getattr(s.objects[i].material, n)))
+        if obj.mesh.colors is not None:
+            out.append(Parameter(f"objects[{i}].mesh.colors", lambda s, i=i: s.objects[i].mesh.colors))
         out.append(Parameter(f"objects[{i}].mesh.vertices", lambda s, i=i: s.objects[i].mesh.vertices))
         if obj.mesh.normals is not None:
             out.append(Parameter(f"objects[{i}].mesh.normals", lambda s, i=i: s.objects[i].mesh.normals))

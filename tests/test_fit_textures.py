@@ -110,6 +110,7 @@ def test_inverse_diagonal_of_a_banded_matrix():
                                rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_texture_and_globals_recovered_noise_free(tmp_path):
     scenes, targets, truth = _ball(tmp_path, size=96, texture_size=16, views=4)
     result = fitting.fit(scenes, targets, FREE)
@@ -130,6 +131,7 @@ def test_texture_and_globals_recovered_noise_free(tmp_path):
         np.asarray(result.scene[0].objects[0].material.diffuse.texels), fitted.astype(np.float32))
 
 
+@pytest.mark.slow
 def test_texels_alone_are_one_closed_form_solve(tmp_path):
     """With everything else fixed at the truth the texels enter linearly: no iteration."""
     scenes, targets, truth = _ball(tmp_path, size=64, texture_size=8,
@@ -198,3 +200,13 @@ def test_synth_textured_dataset(tmp_path):
     assert np.ptp(start_texels.reshape(-1, 3), axis=0).max() == 0.0
     with pytest.raises(DiffphongError, match="textured"):
         write_dataset(tmp_path / "bad", 1, 0, textured="marble", progress=False)
+
+
+@pytest.mark.slow
+def test_gradcheck_covers_texels(tmp_path, x64):
+    """`diffphong.gradcheck` (float64 central differences) reaches a texture's texels."""
+    _ball(tmp_path, size=24, texture_size=4, views=1)
+    scene = diffphong.load_scene(os.path.join(tmp_path, "truth_0.json"))
+    report = diffphong.gradcheck(scene, params=["diffuse"], max_elements=4)
+    assert {r.parameter for r in report.rows} == {"objects[0].material.diffuse.texels"}
+    assert len(report.rows) == 4 and report.ok, report.failures
