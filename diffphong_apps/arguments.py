@@ -16,7 +16,7 @@ RASTER_MODES = ("hard", "soft")
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
 MESH_KINDS = ("icosphere", "uv_sphere", "blob", "torus", "cube", "plane")
 BENCH_FAMILIES = ("speed_error", "scaling", "model", "mitsuba", "profile", "ops", "fitting",
-                  "mitsuba_fit", "sizes", "fit_target", "shadows")
+                  "mitsuba_fit", "sizes", "fit_target", "shadows", "textures")
 
 #: command -> one line of help (the order of `diffphong --help`)
 COMMANDS = {

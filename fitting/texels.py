@@ -38,8 +38,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from diffphong import DiffphongError, Scene, Texture, VertexColors
-from diffphong.caches import compile_seconds_since, listen_for_compiles
-from diffphong.textures import bilinear_taps  # diffphong.textures: public, as diffphong.caches
+from diffphong import caches, textures
 
 from .objective import Problem, _view_residual, build_problem
 from .solve import coarse_problem
@@ -144,6 +143,32 @@ def _with_texels(scene: Scene, units, texels) -> Scene:
                                   for u in units], scene, list(texels))
 
 
+def texture_problem(scenes: Sequence[Scene], targets, free, masks=None, weights=None):
+    """The cached problem of a texture fit as `fitting.fit` builds it, its free textures and
+    its start: (problem, units, theta, texels), for solvers of one's own on the same
+    objective (`texture_residuals`; the bench's Adam)."""
+    from .fitter import check_inputs  # fitter dispatches here: imported when called
+
+    scenes, targets, sqrt_w = check_inputs(scenes, targets, masks, weights, "lm", 1, 0)
+    units, rest = split_free(free, scenes)
+    _check_scenes(scenes, units)
+    layout = make_layout(rest, scenes) if rest else Layout((), ())
+    problem = build_problem(scenes, targets, layout, sqrt_w)
+    theta = jnp.asarray(to_theta(layout, scenes[0]) if layout.size else np.zeros(0),
+                        jnp.result_type(float))
+    texels = [jnp.asarray(getattr(scenes[0].objects[u.index].material, u.field).texels)
+              for u in units]
+    return problem, tuple(units), theta, texels
+
+
+def texture_residuals(theta, texels, problem: Problem, units) -> jax.Array:
+    """The weighted residuals of every view with the free textures' texels set to `texels`
+    (traceable: jit, grad)."""
+    return jnp.concatenate([
+        _view_residual(_with_texels(apply(problem.layout, theta, s), units, texels), v)
+        for s, v in zip(problem.scenes, problem.views)])
+
+
 @eqx.filter_jit
 def _linearize(theta, texels, problem: Problem, units):
     """Cost, and the blocks of the normal equations at (theta, texels): per texture unit the
@@ -172,7 +197,7 @@ def _linearize(theta, texels, problem: Problem, units):
             mine = (view.object_index == u.index)[:, None]
             a = jnp.where(mine, sd[k].reshape(n, 3), 0.0)        # sqrt(w) d_p per channel
             rr = r[k].reshape(n, 3)
-            index, weight = bilinear_taps(shape[:2], view.uv)     # (n, 4) each
+            index, weight = textures.bilinear_taps(shape[:2], view.uv)     # (n, 4) each
             flat = index.reshape(-1)
             g = g + jax.ops.segment_sum((weight[..., None] * (a * rr)[:, None]).reshape(-1, 3),
                                         flat, count)
@@ -211,7 +236,7 @@ def _moved(texels, changes):
 
 
 def _fit_textures(scenes, targets, sqrt_w, free, max_steps, rtol, progress) -> FitResult:
-    listen_for_compiles()
+    caches.listen_for_compiles()
     start, t0 = time.perf_counter(), time.time()
     units, rest = split_free(free, scenes)
     _check_scenes(scenes, units)
@@ -374,7 +399,7 @@ def _result(problem, scenes, units, layout, theta, texels, lin, cost, start_cost
         iterations=steps, coarse_iterations=coarse_steps, residual=math.sqrt(cost / count),
         result=result,
         success=result == "successful", solver="lm-texels",
-        wall_seconds=time.perf_counter() - start, compile_seconds=compile_seconds_since(t0),
+        wall_seconds=time.perf_counter() - start, compile_seconds=caches.compile_seconds_since(t0),
         solve_seconds=solve_seconds,
         identifiability={"unseen_texels": unseen_count, "unsampled_texels": unseen_count - weak,
                          "weak_texels": weak, "unidentifiable": []},

@@ -34,11 +34,12 @@ def _ball(folder, size=64, texture_size=8, views=2, **start):
     return scenes, targets, texels
 
 
+@pytest.mark.slow  # ~20 s: the dense Jacobian of every texel compiles
 def test_normal_equations_equal_the_dense_jacobian(tmp_path):
     """Every block the fitter assembles (gradients, the texel stencil, the coupling to the
     global numbers, their Gram matrix) equals J^T J and J^T r of the dense Jacobian, and the
     step it solves equals the dense damped normal equations' solution."""
-    scenes, targets, _ = _ball(tmp_path, size=40, texture_size=8)
+    scenes, targets, _ = _ball(tmp_path, size=32, texture_size=4)
     targets = [t * 1.1 + 0.01 for t in targets]  # a residual everywhere
     scenes, targets, sqrt_w = check_inputs(scenes, targets, None, None, "lm", 10, 0)
     units, rest = tx.split_free(FREE, scenes)

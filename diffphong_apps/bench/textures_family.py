@@ -58,24 +58,15 @@ def _adam(scenes, targets, truth, seen, budget: float, learning_rate: float):
     import jax.numpy as jnp
     import optax
 
-    from fitting import texels as tx
-    from fitting.fitter import check_inputs
-    from fitting.objective import _view_residual, build_problem
-    from fitting.params import apply, make_layout, to_theta
+    import fitting
 
-    scenes, targets, sqrt_w = check_inputs(scenes, targets, None, None, "lm", 1, 0)
-    units, rest = tx.split_free(FREE, scenes)
-    layout = make_layout(rest, scenes)
-    problem = build_problem(scenes, targets, layout, sqrt_w)
-    params = (jnp.asarray(scenes[0].objects[0].material.diffuse.texels),
-              jnp.asarray(to_theta(layout, scenes[0]), jnp.float32))
+    problem, units, theta, texels = fitting.texture_problem(scenes, targets, FREE)
+    params = (texels[0], theta)
     optimizer = optax.adam(learning_rate)
 
     def loss(params, problem):
         texels, theta = params
-        return sum(jnp.sum(_view_residual(tx._with_texels(apply(layout, theta, s), units,
-                                                          [texels]), v) ** 2)
-                   for s, v in zip(problem.scenes, problem.views))
+        return jnp.sum(fitting.texture_residuals(theta, [texels], problem, units) ** 2)
 
     @eqx.filter_jit
     def step(params, state, problem):
