@@ -34,6 +34,7 @@ from .batch_report import finish
 from .objective import Problem, cost
 from .result import FitResult
 from .solve import SOLVERS, SolverConfig, solve_problem
+from .texels import has_free_textures
 from .uncertainty import TOLERANCE, residuals_and_jacobian
 
 __all__ = ["AXIS", "Prepared", "Shapes", "chunk_size", "finish", "fit_batch",
@@ -166,6 +167,11 @@ def fit_batch(scenes: Sequence[Scene], targets: Sequence, free, *, solver: str =
     `problem_mesh()`, every device). `progress(k)` is called as k more problems are done.
     Returns one `FitResult` per problem, in order. Raises DiffphongError on bad input."""
     start = time.perf_counter()
+    first = list(scenes[:1]) if isinstance(scenes, (list, tuple)) else []
+    if first and isinstance(first[0], Scene) and has_free_textures(free, first):
+        raise DiffphongError("free parameters: a free texture (thousands of texels) is not a "
+                             "problem fit_batch batches; fit each with fitting.fit, which "
+                             "solves it by its structure (fitting.texels)")
     config = _config(solver, max_steps, rtol, atol, linear_init)
     mesh = problem_mesh() if mesh is None else mesh
     before = program_counts()

@@ -175,6 +175,8 @@ def test_bad_texture_fits_are_refused(tmp_path):
                                                       mode="soft")}) for s in scenes]
     with pytest.raises(DiffphongError, match="hard mode"):
         fitting.fit(soft, targets, FREE)
+    with pytest.raises(DiffphongError, match="fit_batch"):
+        fitting.fit_batch(scenes, targets, FREE)
     import equinox as eqx
     shiny = [eqx.tree_at(lambda s: s.objects[0].material.shininess, s,
                          diffphong.Texture(np.full((4, 4, 1), 20.0))) for s in scenes]
