@@ -109,6 +109,7 @@ def test_host_estimate_of_a_clipped_scene_equals_what_the_selection_pass_needs(t
     assert caps.clip and caps.pairs >= host.pairs_needed and caps.per_tile >= host.per_tile_needed
 
 
+@pytest.mark.slow
 def test_first_render_of_a_clipped_structure_compiles_once(tmp_path):
     """Before the host clipped for its count, a first render of a scene crossing the near
     plane compiled with a guess, overflowed it, and compiled again."""

@@ -346,6 +346,7 @@ def test_unknown_key_warns_in_one_line(world, tmp_path):
     assert (tmp_path / "ok.png").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_FIT, reason="the fit command is not in this build")
 def test_fit_from_an_absurd_start_reports_instead_of_answering(world, tmp_path):
     """Diffuse 1e5, shininess 1e4, the light a million units away: the fit cannot recover

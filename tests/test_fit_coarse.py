@@ -25,7 +25,8 @@ def small_stage(monkeypatch):
     return solve
 
 
-@pytest.mark.parametrize("noise", [0.0, pytest.param(0.02, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("noise", [pytest.param(0.0, marks=pytest.mark.slow),
+                                   pytest.param(0.02, marks=pytest.mark.slow)])
 def test_coarse_then_full_is_the_full_solution(small_stage, noise, tmp_path):
     import diffphong
     import fitting

@@ -122,6 +122,7 @@ def _check_case(name, scene_files, **kwargs):
     return scene, report
 
 
+@pytest.mark.slow  # every leaf of a hard scene in float64 (~25 s cold)
 def test_hard_all_leaves(x64, scene_files):
     scene, report = _check_case(HARD_FAST, scene_files)
     assert scene.objects[0].mesh.normals is not None

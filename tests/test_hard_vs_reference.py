@@ -106,7 +106,16 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# the default run covers each projection, shading mode, clipping plane and extension once;
+# the rest of the matrix runs in the slow step
+SLOW_CASES = {"floor-behind-eye-gouraud-nocull", "perspective-flat", "orthographic-flat",
+              "no-attenuation", "attenuation-k3", "two-objects-gouraud-ortho", "two-objects-flat",
+              "near-cut-inside-ortho", "far-cut-ortho-flat", "tilted-up-ortho", "tall-image",
+              "file-normals-gouraud"}
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES
+                                  else c for c in CASES])
 def test_hard_matches_reference(tmp_path, case):
     scene, meshes = CASES[case]()
     path = write_scene(tmp_path, scene, meshes)

@@ -148,7 +148,8 @@ def test_batched_solves_on_two_cpu_devices_finish(tmp_path):
     assert proc.stdout.split()[-2:] == ["OK", "2"]
 
 
-@pytest.mark.parametrize("solver", ["lm", pytest.param("gauss-newton", marks=pytest.mark.slow),
+@pytest.mark.parametrize("solver", [pytest.param("lm", marks=pytest.mark.slow),
+                                    pytest.param("gauss-newton", marks=pytest.mark.slow),
                                     pytest.param("dogleg", marks=pytest.mark.slow)])
 def test_batched_solvers_make_no_lapack_call(tmp_path, solver):
     from diffphong.scene import load_scene

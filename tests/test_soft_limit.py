@@ -11,6 +11,7 @@ with sigma and gamma: neighbouring faces' coverage sigmoid(-d^2 / sigma) with d 
 the occluded faces' and background's weights exp(-delta_zn / gamma).
 """
 
+import pytest
 import dataclasses
 
 import equinox as eqx
@@ -45,6 +46,7 @@ def _interior(face_ids, valid):
     return same & valid
 
 
+@pytest.mark.slow
 def test_soft_converges_to_hard_away_from_edges(x64, tmp_path):
     soft = _scene(tmp_path)
     hard = dataclasses.replace(soft, raster=dataclasses.replace(soft.raster, mode="hard"))
