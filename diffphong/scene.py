@@ -420,7 +420,10 @@ def _material_entry(value, path: str | None, folder: str | None):
         return {"vertex_colors": True}
     if isinstance(value, Texture):
         path = path or value.path
-        if folder is not None and path:
+        if not path:
+            raise DiffphongError("a texture made in Python has no file: save the scene with "
+                                 "save_scene, which writes its texels beside it")
+        if folder is not None:
             path = os.path.relpath(path, os.path.abspath(folder))
         return {"texture": path}
     return _list(value)

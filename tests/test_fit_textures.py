@@ -213,3 +213,25 @@ def test_gradcheck_covers_texels(tmp_path, x64):
     report = diffphong.gradcheck(scene, params=["diffuse"], max_elements=4)
     assert {r.parameter for r in report.rows} == {"objects[0].material.diffuse.texels"}
     assert len(report.rows) == 4 and report.ok, report.failures
+
+
+def test_save_scene_writes_textures_beside_it_exactly(tmp_path):
+    """A texture's texels (fitted ones) go beside the saved scene as linear EXR and load back
+    bit for bit; one made in Python has no file until save_scene writes it."""
+    import equinox as eqx
+
+    _ball(tmp_path, size=16, texture_size=4, views=1)
+    scene = diffphong.load_scene(os.path.join(tmp_path, "truth_0.json"))
+    texels = np.random.default_rng(0).uniform(0.0, 1.0, (3, 5, 3)).astype(np.float32)
+    scene = eqx.tree_at(lambda s: s.objects[0].material.specular, scene, diffphong.Texture(texels))
+    with pytest.raises(DiffphongError, match="save_scene"):
+        diffphong.scene_to_dict(scene)
+    path = tmp_path / "out" / "fitted.json"
+    path.parent.mkdir()
+    diffphong.save_scene(scene, path)
+    assert sorted(p.name for p in path.parent.iterdir()) == [
+        "fitted.json", "fitted.objects0.diffuse.exr", "fitted.objects0.specular.exr"]
+    back = diffphong.load_scene(path)
+    np.testing.assert_array_equal(np.asarray(back.objects[0].material.specular.texels), texels)
+    np.testing.assert_array_equal(np.asarray(back.objects[0].material.diffuse.texels),
+                                  np.asarray(scene.objects[0].material.diffuse.texels))
