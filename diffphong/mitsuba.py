@@ -116,14 +116,35 @@ def _look_at(mi, eye, target, up):
         return t.look_at(origin=list(eye), target=list(target), up=list(up))
 
 
-def render_target(mesh_path: str, *, reflectance, light_position, intensity, eye=(0.0, 0.0, 3.0),
-                  target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_y_deg: float = 45.0,
-                  width: int = 96, height: int = 96, spp: int = 256, seed: int = 0) -> np.ndarray:
+def _objects(mesh_path, reflectance) -> list:
+    """[(mesh file, reflectance)]: one mesh file and its reflectance, or a list of
+    (file, reflectance) pairs as `mesh_path` (then `reflectance` is None)."""
+    if isinstance(mesh_path, (str, os.PathLike)):
+        if reflectance is None:
+            raise ValueError("render_target / matching_scene: give the mesh's reflectance")
+        return [(mesh_path, reflectance)]
+    if reflectance is not None:
+        raise ValueError("render_target / matching_scene: with several meshes give each its "
+                         "reflectance in the (file, reflectance) pairs, not `reflectance`")
+    return [(path, rho) for path, rho in mesh_path]
+
+
+def render_target(mesh_path, *, reflectance=None, light_position, intensity,
+                  eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0),
+                  fov_y_deg: float = 45.0, width: int = 96, height: int = 96, spp: int = 256,
+                  seed: int = 0) -> np.ndarray:
     """Mitsuba 3's image (H, W, 3 linear RGB, float32) of the mesh file with a `diffuse` BSDF
     of `reflectance` under a `point` emitter of `intensity` at `light_position`, seen by a
     perspective camera (world space, look-at as in SCENE_FORMAT.md, `fov_y_deg` the full
-    vertical angle), `direct` integrator, box pixel filter, `spp` independent samples a pixel."""
+    vertical angle), `direct` integrator, box pixel filter, `spp` independent samples a pixel.
+    `mesh_path` may instead be a list of (mesh file, reflectance) pairs: several diffuse
+    meshes (Mitsuba's shadow rays see all of them)."""
     mi, _ = import_mitsuba()
+    meshes = {f"mesh{i}" if i else "mesh": {
+        "type": "ply", "filename": os.path.abspath(path), "bsdf": {
+            "type": "diffuse", "reflectance": {"type": "rgb", "value": [
+                float(x) for x in np.broadcast_to(rho, 3)]}}}
+        for i, (path, rho) in enumerate(_objects(mesh_path, reflectance))}
     scene = mi.load_dict({
         "type": "scene", "integrator": {"type": "direct"},
         "sensor": {"type": "perspective", "fov": float(fov_y_deg), "fov_axis": "y",
@@ -135,23 +156,23 @@ def render_target(mesh_path: str, *, reflectance, light_position, intensity, eye
         "light": {"type": "point", "position": [float(x) for x in light_position],
                   "intensity": {"type": "rgb", "value": [float(x) for x in np.broadcast_to(
                       intensity, 3)]}},
-        "mesh": {"type": "ply", "filename": os.path.abspath(mesh_path),
-                 "bsdf": {"type": "diffuse", "reflectance": {
-                     "type": "rgb", "value": [float(x) for x in reflectance]}}},
+        **meshes,
     })
     return np.asarray(mi.render(scene, spp=int(spp), seed=int(seed)), np.float32)
 
 
-def matching_scene(mesh_file: str, *, reflectance, light_position, intensity,
+def matching_scene(mesh_file, *, reflectance=None, light_position, intensity,
                    eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0),
                    fov_y_deg: float = 45.0, width: int = 96, height: int = 96,
-                   supersampling: int = 4) -> dict:
+                   supersampling: int = 4, shadows: bool = False) -> dict:
     """The scene file (a dict, SCENE_FORMAT.md) of this model that renders what
     `render_target` renders with the same arguments: diffuse = rho, intensity = I / pi,
     the inverse square law, no specular term, no ambient light, and `supersampling` x
-    `supersampling` samples a pixel for the box filter. `mesh_file` is relative to the
-    folder the scene file will be written to."""
-    return {
+    `supersampling` samples a pixel for the box filter. `mesh_file` (or each file of a list
+    of (file, reflectance) pairs) is relative to the folder the scene file will be written
+    to. `shadows`: the page's hard shadows with their default bias (Mitsuba has them always;
+    off, a scene that shadows itself or another object differs from Mitsuba's image)."""
+    data = {
         "image": {"width": int(width), "height": int(height), "background": 0.0},
         "camera": {"eye": list(map(float, eye)), "target": list(map(float, target)),
                    "up": list(map(float, up)), "projection": "perspective",
@@ -162,7 +183,10 @@ def matching_scene(mesh_file: str, *, reflectance, light_position, intensity,
         "attenuation": {"quadratic": 1.0},
         "shading": "phong",
         "raster": {"mode": "hard", "supersampling": int(supersampling)},
-        "objects": [{"mesh": mesh_file, "material": {
-            "ambient": 0.0, "diffuse": [float(x) for x in reflectance], "specular": 0.0,
-            "shininess": 1.0}}],
+        "objects": [{"mesh": str(path), "material": {
+            "ambient": 0.0, "diffuse": [float(x) for x in np.broadcast_to(rho, 3)],
+            "specular": 0.0, "shininess": 1.0}} for path, rho in _objects(mesh_file, reflectance)],
     }
+    if shadows:
+        data["shadows"] = {}
+    return data
