@@ -1,6 +1,9 @@
 """Mitsuba 3's renders as targets (SCENE_FORMAT.md, "Matching a physically based renderer"):
 examples/fit_mitsuba.py at full settings recovers the reflectance within 1% per channel and the
-light within 1% of its distance, on an icosphere and a blob, at 96x96 and 256x256.
+light within 1% of its distance, on an icosphere and a blob, at 96x96 and 256x256;
+examples/fit_mitsuba_shadow.py recovers a ball's and the ground's reflectances (within 1%)
+and the light (within 1% of its distance) from Mitsuba's image of the ball on the ground with
+shadows on, and misses by 10% or more without them.
 
 Mitsuba is optional (`.[bench]`) and needs an LLVM of version 19 or later: without them the
 test is skipped, with the reason that `diffphong.mitsuba.import_mitsuba` gives.
@@ -14,8 +17,16 @@ import os
 import numpy as np
 import pytest
 
-EXAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples",
-                       "fit_mitsuba.py")
+EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples")
+EXAMPLE = os.path.join(EXAMPLES, "fit_mitsuba.py")
+
+
+def _example(name: str):
+    spec = importlib.util.spec_from_file_location(f"example_{name}",
+                                                  os.path.join(EXAMPLES, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _mitsuba_or_skip():
@@ -70,4 +81,49 @@ def test_fit_mitsuba_targets(tmp_path):
     for case in claimed:
         assert np.max(case["rho_error"]) < 0.01, case
         assert case["light_error"] < 0.01, case
+    assert os.path.getsize(result["figure"]) > 1000
+
+
+def test_matching_scene_of_several_meshes_with_shadows(tmp_path):
+    """Several (mesh, reflectance) pairs: one object each, in order, with their own diffuse;
+    `shadows=True` turns on the page's shadows with the default bias (no Mitsuba needed)."""
+    import json
+
+    import diffphong
+    from diffphong.mitsuba import matching_scene, write_ply
+    from scenes import grid_plane, icosphere
+
+    write_ply(tmp_path / "ball.ply", *icosphere(1))
+    write_ply(tmp_path / "ground.ply", *grid_plane(4.0, 1))
+    pairs = [("ball.ply", (0.7, 0.45, 0.25)), ("ground.ply", 0.5)]
+    for shadows in (True, False):
+        data = matching_scene(pairs, light_position=(1, 2, 3), intensity=10.0, width=8,
+                              height=6, shadows=shadows)
+        path = tmp_path / f"scene_{shadows}.json"
+        path.write_text(json.dumps(data))
+        scene = diffphong.load_scene(path)
+        assert len(scene.objects) == 2
+        np.testing.assert_allclose(np.asarray(scene.objects[0].material.diffuse),
+                                   (0.7, 0.45, 0.25), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(scene.objects[1].material.diffuse), 0.5, rtol=1e-6)
+        assert (scene.shadows is not None) == shadows
+    with pytest.raises(ValueError, match="reflectance"):
+        matching_scene(pairs, reflectance=(0.5, 0.5, 0.5), light_position=(1, 2, 3),
+                       intensity=1.0)
+
+
+@pytest.mark.slow  # two 96x96 fits with 36 samples a pixel, one with shadows: ~2 minutes
+def test_fit_mitsuba_ball_on_the_ground(tmp_path):
+    _mitsuba_or_skip()
+    module = _example("fit_mitsuba_shadow")
+    result = module.main(["--out", str(tmp_path)])
+    failed = [c for c in result["checks"] if not c[3]]
+    assert not failed, failed
+    on, off = result["cases"]
+    assert on["shadows"] and not off["shadows"] and on["side"] == 96
+    assert on["result"] == "successful"
+    assert np.max(on["ball_error"]) < 0.01 and np.max(on["ground_error"]) < 0.01, on
+    assert on["light_error"] < 0.01, on
+    # without shadows the lit ground around the shadow and the ball cannot both fit
+    assert max(off["rho_error"], off["light_error"]) > 0.1, off
     assert os.path.getsize(result["figure"]) > 1000
