@@ -4,6 +4,8 @@ Problems that differ in image size, mesh size or drawn-pixel count are padded to
 largest: padded pixels have weight 0 and padded faces are never referenced by a fragment, so
 padding changes no residual and no answer. Meshes leave the per-problem scenes (their
 geometry is in the cached views), so scenes of different meshes share one pytree structure.
+With shadows, a "pixels" view's visibility is padded with 1 (padded rows have weight 0) and
+its geometry (where a light is free) with zero-area faces (0, 0, 0), which occlude nothing.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from diffphong import Mesh as SceneMesh
 
 from .objective import Problem, View
 
-__all__ = ["Shapes", "check_structures", "pad", "padded", "padded_stack", "padded_view",
+__all__ = ["Shapes", "check_structures", "pad", "pad_geometry", "padded", "padded_stack", "padded_view",
            "real_rows", "shapes_of", "stack", "without_meshes"]
 
 
@@ -41,6 +43,9 @@ def shapes_of(problem: Problem) -> Shapes:
     vertices = faces = pixels = 0
     if view.kind == "pixels":
         pixels = int(view.target.shape[0])
+        if view.geometry is not None:  # shadows with a light free: the geometry travels too
+            vertices = int(view.geometry.vertices.shape[-2])
+            faces = int(view.geometry.faces.shape[-2])
     else:
         vertices, faces = int(view.geometry.vertices.shape[0]), int(view.geometry.faces.shape[0])
     return Shapes(scene.height, scene.width, pixels, vertices, faces)
@@ -71,24 +76,34 @@ def without_meshes(scene: Scene, shapes: Shapes, batch: tuple = ()) -> Scene:
     return dataclasses.replace(scene, objects=objects, width=shapes.width, height=shapes.height)
 
 
+def pad_geometry(g: Geometry, s: Shapes) -> Geometry:
+    """`g` (one problem's, or stacked) padded to `s.vertices` vertices and `s.faces` faces:
+    padded faces are (0, 0, 0), of zero area (never drawn, never an occluder)."""
+    return Geometry(vertices=pad(g.vertices, (s.vertices, 3)),
+                    vertex_normals=pad(g.vertex_normals, (s.vertices, 3)),
+                    faces=pad(g.faces, (s.faces, 3)), face_object=pad(g.face_object, (s.faces,)),
+                    vertex_object=pad(g.vertex_object, (s.vertices,)))
+
+
 def padded_view(view: View, s: Shapes) -> View:
     """`view` (one problem's, or stacked) padded to the shapes `s`."""
     if view.kind == "pixels":
         n = s.pixels
+        visibility = None if view.visibility is None else tuple(
+            pad(v, (n, 1), 1.0) for v in view.visibility)
+        geometry = None if view.geometry is None else pad_geometry(view.geometry, s)
         return View(target=pad(view.target, (n, 3)), sqrt_weight=pad(view.sqrt_weight, (n, 3)),
                     background=np.asarray(view.background), points=pad(view.points, (n, 3)),
                     normals=pad(view.normals, (n, 3)), view_dirs=pad(view.view_dirs, (n, 3)),
-                    object_index=pad(view.object_index, (n,)), kind="pixels")
+                    object_index=pad(view.object_index, (n,)), geometry=geometry,
+                    visibility=visibility, kind="pixels")
     if view.kind != "image":
         raise DiffphongError("fit_batch: the camera cannot be free in a batch (every problem "
                              "would rasterize in every step); fit it with fitting.fit")
     g, f = view.geometry, view.fragments
     h, w, k = s.height, s.width, f.face.shape[-1]
     n = f.face.shape[-3] // view.target.shape[-3]  # supersampling: n x n fragments a pixel
-    geometry = Geometry(vertices=pad(g.vertices, (s.vertices, 3)),
-                        vertex_normals=pad(g.vertex_normals, (s.vertices, 3)),
-                        faces=pad(g.faces, (s.faces, 3)), face_object=pad(g.face_object, (s.faces,)),
-                        vertex_object=pad(g.vertex_object, (s.vertices,)))
+    geometry = pad_geometry(g, s)
     fh, fw = n * h, n * w
     fragments = Fragments(face=pad(f.face, (fh, fw, k)), bary=pad(f.bary, (fh, fw, k, 3)),
                           depth=pad(f.depth, (fh, fw, k), 1.0), dist2=pad(f.dist2, (fh, fw, k)),

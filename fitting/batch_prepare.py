@@ -7,10 +7,18 @@ grown, by the renderer's own loop `diffphong.grow_until_fits`, until no problem 
 overflows, so no face is dropped silently), and the drawn pixels are gathered in NumPy for
 the whole group at once (`objective.pixel_views`, as for one problem). Other problems are
 built one by one (`objective.build_problem`).
+
+Shadows: the shadow binning's capacities are static fields, so every problem of a batch gets
+the same (the largest any of them needs, counted on the host, doubled where a light is free
+to move). Where the lights are fixed each problem's cached pixels carry their visibility
+(computed once, vmapped per group); where a light is free they carry their geometry (padded
+to the batch's largest), and the visibility is recomputed at every step, as `fitting.fit`
+does.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -20,10 +28,11 @@ import numpy as np
 
 from diffphong import (Capacities, DiffphongError, Scene, canonicalize, capacity_key, caches,
                        counted_capacities, grow_until_fits, pad_scene, rasterize_geometry,
-                       scene_geometry)
+                       scene_geometry, shadow_visibility)
+from diffphong import shadows as shadow_module
 
-from .batch_padding import (Shapes, check_structures, padded, padded_stack, real_rows,
-                            shapes_of, stack, without_meshes)
+from .batch_padding import (Shapes, check_structures, pad, pad_geometry, padded,
+                            padded_stack, real_rows, shapes_of, stack, without_meshes)
 from .fitter import check_inputs
 from .objective import Problem, build_problem, pixel_arrays, pixel_views
 from .params import Layout, make_layout, to_theta
@@ -114,9 +123,83 @@ def batchable(scenes: Sequence[Scene], layout: Layout) -> bool:
         for s in scenes)
 
 
+def light_free(layout: Layout) -> bool:
+    return any(u.kind == "light" and u.field == "position" for u in layout.units)
+
+
+def _with_shadow_capacities(scenes, pairs: int, wide: int, slots: int):
+    return [dataclasses.replace(s, shadows=dataclasses.replace(
+        s.shadows, pairs=pairs, wide=wide, slots=slots)) for s in scenes]
+
+
+def common_shadow_capacities(scenes: Sequence[Scene], moving: bool) -> list:
+    """`scenes` (padded, with shadows) with one set of static shadow capacities: the largest
+    that any of them needs, as counted on the host (`shadows.first_capacities`, with its
+    headroom), twice that where a light moves during the fit. Scenes without shadows are
+    returned as they are."""
+    if scenes[0].shadows is None:
+        return list(scenes)
+    counted = [shadow_module.first_capacities(s, Capacities(1, 1)) for s in scenes]
+    factor = 2 if moving else 1  # capacities are powers of two: so are their doubles
+    return _with_shadow_capacities(scenes, factor * max(c.shadow_pairs for c in counted),
+                                   factor * max(c.shadow_wide for c in counted),
+                                   max(c.shadow_slots for c in counted))
+
+
+def unify_shadow_capacities(problems: Sequence[Problem]) -> list:
+    """Problems built one by one (each with its own static shadow capacities) with the
+    largest capacities of any of them, so that they stack; as they are without shadows."""
+    first = problems[0].scenes[0].shadows
+    if first is None:
+        return list(problems)
+    caps = [max(getattr(p.scenes[0].shadows, f) for p in problems)
+            for f in ("pairs", "wide", "slots")]
+    return [dataclasses.replace(p, scenes=tuple(_with_shadow_capacities(p.scenes, *caps)))
+            for p in problems]
+
+
+@eqx.filter_jit
+def _group_visibility(scenes: Scene, points):
+    """Per light, the visibility (G, n, 1) of each problem's cached points (G, n, 3) in its
+    own scene (a stacked group of one structure and leaf shapes): one compiled call."""
+    caches.TRACE_COUNTS["fit_batch_shadows"] += 1
+    return jax.vmap(lambda s, p: tuple(shadow_visibility(s, scene_geometry(s), p)))(scenes,
+                                                                                  points)
+
+
+_group_geometry = eqx.filter_jit(jax.vmap(scene_geometry))
+
+
+def _shadowed_view(view, rastered, moving: bool, common: Shapes):
+    """The stacked "pixels" view with what its shadows need: per light the visibility of
+    its points (lights fixed), or each problem's geometry padded to `common`'s vertices and
+    faces (a light free: the visibility is recomputed at every step)."""
+    n = view.points.shape[0]
+    if moving:
+        parts = [(ix, jax.device_get(_group_geometry(st))) for ix, _, _, st in rastered]
+        geometry = [None] * n
+        for ix, g in parts:
+            for row, i in enumerate(ix):
+                geometry[i] = pad_geometry(jax.tree_util.tree_map(lambda x, r=row: x[r], g),
+                                           common)
+        stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *geometry)
+        return dataclasses.replace(view, geometry=stacked)
+    visibility = None
+    for ix, _, _, st in rastered:
+        got = jax.device_get(_group_visibility(st, np.asarray(view.points)[np.asarray(ix)]))
+        if visibility is None:
+            visibility = [np.ones((n,) + v.shape[1:], v.dtype) for v in got]
+        for out, v in zip(visibility, got):
+            out[np.asarray(ix)] = v
+    return dataclasses.replace(view, visibility=tuple(visibility))
+
+
 def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | None) -> tuple:
-    # meshes padded to their size classes: one rasterizing program per class, not per mesh
+    # meshes padded to their size classes: one rasterizing program per class, not per mesh;
+    # shadows: one set of static capacities for all (a static field must not split groups)
     scenes = [canonicalize(pad_scene(s)) for s in scenes]
+    moving = light_free(layout)
+    scenes = common_shadow_capacities(scenes, moving)
     groups: dict = {}
     for i, s in enumerate(scenes):
         groups.setdefault(_group_key(s), []).append(i)
@@ -135,11 +218,17 @@ def _prepare_batched(scenes, targets, sqrt_ws, layout, names, shapes: Shapes | N
                                  f"the objects, not more than the {layout.size} free numbers: "
                                  "nothing to fit (is the mask empty, or the object outside the "
                                  "image?)")
+    geometry = (0, 0)
+    if scenes[0].shadows is not None and moving:  # the geometry travels with the views
+        geometry = (max(sum(o.mesh.vertices.shape[-2] for o in s.objects) for s in scenes),
+                    max(s.num_faces for s in scenes))
     common = Shapes(max(s.height for s in scenes), max(s.width for s in scenes),
-                    max(c for _, c in counts), 0, 0)
+                    max(c for _, c in counts), *geometry)
     common = common if shapes is None else common.union(shapes)
     view, pixels = _pixel_views([(ix, g, a) for ix, g, a, _ in rastered], targets, sqrt_ws,
                                 common.pixels)
+    if scenes[0].shadows is not None:
+        view = _shadowed_view(view, rastered, moving, common)
     placeholders = [without_meshes(st, common, (len(ix),)) for ix, _, _, st in rastered]
     check_structures([Problem((p,), (), layout) for p in
                        [jax.tree_util.tree_map(lambda x: x[0], q) for q in placeholders]])
@@ -198,6 +287,7 @@ def prepare_problems(scenes: Sequence[Scene], targets: Sequence, free, *, masks=
             built.append(build_problem([scene], [target], layout, [sqrt_w], samples=False))
             if progress is not None:
                 progress(1)
+        built = unify_shadow_capacities(built)
         common = shapes_of(built[0]) if shapes is None else shapes
         for p in built:
             common = common.union(shapes_of(p))
