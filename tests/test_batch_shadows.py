@@ -39,20 +39,22 @@ def _scene(ball, light, diffuse, floor=FLOOR) -> dict:
 
 
 def _problems(folder):
-    """Truth scenes, starts (reflectances 10-25% off, the light 10% of its distance) and
-    the renderer's shadowed targets."""
+    """Truth scenes, starts (reflectances 10-25% off; with the light moved by 10% of its
+    distance, and with it where it is) and the renderer's shadowed targets."""
     from diffphong import load_scene, render
 
     meshes = {"ball2.obj": icosphere(2, 0.55), "ball1.obj": icosphere(1, 0.55),
               "floor.obj": transformed(grid_plane(4.0, 2), rotation([1, 0, 0], -90),
                                        (0.0, -0.7, 0.0))}
-    truths, starts = [], []
+    truths, starts = [], {"diffuse": [], "diffuse,light_position": []}
     for i, (ball, light, diffuse) in enumerate(CASES):
         truths.append(load_scene(write_scene(folder, _scene(ball, light, diffuse), meshes,
                                              name=f"truth{i}.json")))
-        starts.append(load_scene(write_scene(folder, _scene(
-            ball, [1.1 * x for x in light], [1.25 * x for x in diffuse],
-            [0.9 * x for x in FLOOR]), meshes, name=f"start{i}.json")))
+        for free, moved in (("diffuse", light), ("diffuse,light_position",
+                                                 [1.1 * x for x in light])):
+            starts[free].append(load_scene(write_scene(folder, _scene(
+                ball, moved, [1.25 * x for x in diffuse], [0.9 * x for x in FLOOR]), meshes,
+                name=f"start{i}_{len(free)}.json")))
     return truths, starts, [np.asarray(render(t)) for t in truths]
 
 
@@ -67,6 +69,7 @@ def test_fit_batch_with_shadows_matches_fitting_alone(problems, free):
     import fitting
 
     truths, starts, targets = problems
+    starts = starts[free]
     together = fitting.fit_batch(starts, targets, free)
     alone = [fitting.fit(s, t, free) for s, t in zip(starts, targets)]
     assert together[0].programs["size_classes"] == 2
