@@ -30,8 +30,10 @@ def _unit(a):
     inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     return tuple(x * inv for x in a)
 
-#: tiles per side of each of the six cube faces around a light
-GRID = 64
+#: tiles per side of each of the six cube faces around a light: 96 (55,296 tiles, 16 bits)
+#: keeps a tile and a triangle of a mesh of up to 65,536 faces in one 32-bit sort key
+#: (`_sort_tile_pairs`); finer tiles than 64 halve the ray tests of a 20k-face mesh's shadow
+GRID = 96
 #: levels of the distance bounds that order each tile's triangles
 BOUND_LEVELS = (1 << 15) - 1
 #: the frusta of the cube faces are widened by this much (face units), and every box too, so
@@ -213,6 +215,17 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
     return pairs, wide
 
 
+def _sort_tile_pairs(tile: Array, rank: Array, tile_max: int, rank_max: int):
+    """Sorts (tile, rank) pairs: packed into one uint32 key where both fit in 32 bits (XLA's
+    CPU sort of one operand is several times faster than of two), else a two-key sort."""
+    rank_bits = max(1, int(rank_max).bit_length())
+    if int(tile_max).bit_length() + rank_bits > 32:
+        return _sort_pairs(tile, rank, tile_max, rank_max)
+    key = jnp.sort((tile.astype(jnp.uint32) << rank_bits) | rank.astype(jnp.uint32))
+    return ((key >> rank_bits).astype(jnp.int32),
+            (key & ((1 << rank_bits) - 1)).astype(jnp.int32))
+
+
 class Bins(eqx.Module):
     """Triangles binned around one light: per tile its run in the sorted pairs, nearest
     first: the `face` of each pair and its `bound` (ascending in each run)."""
@@ -261,7 +274,7 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
             + tx0[item] + local % span[item])
     tile = jnp.where(q < total, tile, num_tiles).astype(jnp.int32)
     # a tile is on one cube face and a triangle is there once: (tile, rank) pairs are unique
-    tile, rank = _sort_pairs(tile, item_rank[item], num_tiles, num_faces - 1)
+    tile, rank = _sort_tile_pairs(tile, item_rank[item], num_tiles, num_faces - 1)
     # pairs per tile from the boxes (a 2-D difference array per cube face: four scatters of
     # the items instead of one of the pairs), and where each tile's run starts
     diff = jnp.zeros((6, GRID + 1, GRID + 1), jnp.int32)

@@ -87,7 +87,8 @@ def _by_work(counts: Array):
 def _points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
     """What both loops need: the bins, each point's direction and distance from the light,
     its tile's start and count, the distance within which a triangle may shade it, and the
-    work order."""
+    work order. Hard: a point's count is only its tile's triangles nearer than that distance
+    (`_nearer`): the loop tests no others, and the work order groups points of similar work."""
     capacity, wide_capacity = caps
     bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
     q = points - light_position
@@ -96,8 +97,25 @@ def _points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
     limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
     first = bins.start[tile]
     counts = jnp.where(valid & (d > 2 * bias), bins.count[tile], 0)
+    if not soft:
+        counts = _nearer(bins, first, counts, limit, capacity)
     order, work, chunk_max = _by_work(counts)
     return bins, q, d, first, limit, order, work, chunk_max
+
+
+def _nearer(bins, first, counts, limit, capacity):
+    """Per point, how many of its tile's triangles (a run of `counts` from `first`, bounds
+    ascending) have a distance bound below `limit`: a binary search in the run."""
+    def step(state):
+        lo, hi = state
+        mid = (lo + hi) // 2
+        below = bins.bound[jnp.minimum(first + mid, capacity - 1)] < limit
+        go = lo < hi
+        return jnp.where(go & below, mid + 1, lo), jnp.where(go & ~below, mid, hi)
+
+    lo, _ = jax.lax.while_loop(lambda s: jnp.any(s[0] < s[1]), step,
+                               (jnp.zeros_like(counts), counts))
+    return lo
 
 
 def _candidates(bins, base, cnt, limit, j, capacity):
@@ -121,14 +139,16 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
     def one_chunk(c, hit):
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
         cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
-        base, near = first[ids], limit[ids]
+        base = first[ids]
         origin = [points[ids, i] for i in range(3)]
         dirn = [direction[ids, i] for i in range(3)]
         hi = d[ids] - bias
 
         def one(state):
             j, acc, _ = state
-            face, live = _candidates(bins, base, cnt, near, j, capacity)
+            # every one of a point's first `cnt` triangles is near enough (`_nearer`)
+            live = j < cnt
+            face = bins.face[jnp.minimum(base + j, capacity - 1)]
             acc = acc | (live & _segment_hits(origin, dirn, bias, hi,
                                               [table[face, i] for i in range(9)]))
             return j + 1, acc, jnp.any(live & ~acc)
