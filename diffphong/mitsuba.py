@@ -6,8 +6,9 @@ renders `rho I / pi * max(N.L, 0) * visibility / d^2`. That is this project's mo
 `diffuse = rho`, `intensity = I / pi`, `attenuation {"quadratic": 1}`, no specular term and no
 ambient light, the same vertex normals (written into the mesh file that both renderers read),
 and supersampling for the box filter's average over the pixel. This module writes such a mesh
-file, renders the Mitsuba image and builds the matching scene; `examples/fit_mitsuba.py` fits
-one to the other.
+file, renders the Mitsuba image and builds the matching scene (of one mesh, or of several with
+shadows: a ball on the ground); `examples/fit_mitsuba.py` and `examples/fit_mitsuba_shadow.py`
+fit one to the other.
 
 Mitsuba is optional (`pip install -e ".[bench]"`). Its `llvm_ad_rgb` variant needs an LLVM
 shared library: drjit 1.5 fails on its first kernel with LLVM 14 (Debian 12's default), so

@@ -8,7 +8,8 @@ for the pixel filter. From a start 15-30% off, the fitter recovers the three ref
 numbers and the light position, on an icosphere and on a potato-shaped blob (its radius
 varies by +-30%), at 96x96 and 256x256 (--quick: 96x96 only).
 
-What the model leaves out: shadows. On a smooth-shaded mesh Mitsuba's shadow rays see the
+What this fit leaves out: shadows (examples/fit_mitsuba_shadow.py turns them on, for a ball
+on the ground). On a smooth-shaded mesh Mitsuba's shadow rays see the
 flat faces, so the band along the terminator where a face turns from the light while its
 interpolated normal does not is dark in Mitsuba's image and lit in ours; the script prints
 how much of the image that is and how it biases the fit.
