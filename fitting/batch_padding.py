@@ -5,7 +5,8 @@ largest: padded pixels have weight 0 and padded faces are never referenced by a 
 padding changes no residual and no answer. Meshes leave the per-problem scenes (their
 geometry is in the cached views), so scenes of different meshes share one pytree structure.
 With shadows, a "pixels" view's visibility is padded with 1 (padded rows have weight 0) and
-its geometry (where a light is free) with zero-area faces (0, 0, 0), which occlude nothing.
+its geometry (where a light is free) with zero-area faces (0, 0, 0), which occlude nothing;
+whatever other per-pixel arrays a view carries are padded with it.
 """
 
 from __future__ import annotations
@@ -78,25 +79,45 @@ def without_meshes(scene: Scene, shapes: Shapes, batch: tuple = ()) -> Scene:
 
 def pad_geometry(g: Geometry, s: Shapes) -> Geometry:
     """`g` (one problem's, or stacked) padded to `s.vertices` vertices and `s.faces` faces:
-    padded faces are (0, 0, 0), of zero area (never drawn, never an occluder)."""
-    return Geometry(vertices=pad(g.vertices, (s.vertices, 3)),
-                    vertex_normals=pad(g.vertex_normals, (s.vertices, 3)),
-                    faces=pad(g.faces, (s.faces, 3)), face_object=pad(g.face_object, (s.faces,)),
-                    vertex_object=pad(g.vertex_object, (s.vertices,)))
+    padded faces are (0, 0, 0), of zero area (never drawn, never an occluder). Texture
+    coordinates per face corner and colours per vertex, where the geometry has them, too."""
+    padded = dict(vertices=pad(g.vertices, (s.vertices, 3)),
+                  vertex_normals=pad(g.vertex_normals, (s.vertices, 3)),
+                  faces=pad(g.faces, (s.faces, 3)), face_object=pad(g.face_object, (s.faces,)),
+                  vertex_object=pad(g.vertex_object, (s.vertices,)))
+    if getattr(g, "uv", None) is not None:
+        padded["uv"] = pad(g.uv, (s.faces, 3, 2))
+    if getattr(g, "colors", None) is not None:
+        padded["colors"] = pad(g.colors, (s.vertices, 3))
+    return dataclasses.replace(g, **padded)
+
+
+def _padded_pixels(view: View, s: Shapes) -> View:
+    """A "pixels" view padded to `s.pixels` rows: every per-pixel array (whatever the view
+    carries) with zeros (weight 0: no residual), the visibility with 1, the geometry (shadows,
+    a light free) to the batch's vertices and faces."""
+    n = s.pixels
+    stacked = np.ndim(view.object_index) == 2
+    changes = {}
+    for f in dataclasses.fields(view):
+        value = getattr(view, f.name)
+        if value is None or f.name in ("kind", "samples_per_pixel"):
+            continue
+        if f.name == "background":
+            changes[f.name] = np.asarray(value)
+        elif f.name == "visibility":
+            changes[f.name] = tuple(pad(v, (n, 1), 1.0) for v in value)
+        elif f.name == "geometry":
+            changes[f.name] = pad_geometry(value, s)
+        else:
+            changes[f.name] = pad(value, (n,) + np.shape(value)[1 + stacked:])
+    return dataclasses.replace(view, **changes)
 
 
 def padded_view(view: View, s: Shapes) -> View:
     """`view` (one problem's, or stacked) padded to the shapes `s`."""
     if view.kind == "pixels":
-        n = s.pixels
-        visibility = None if view.visibility is None else tuple(
-            pad(v, (n, 1), 1.0) for v in view.visibility)
-        geometry = None if view.geometry is None else pad_geometry(view.geometry, s)
-        return View(target=pad(view.target, (n, 3)), sqrt_weight=pad(view.sqrt_weight, (n, 3)),
-                    background=np.asarray(view.background), points=pad(view.points, (n, 3)),
-                    normals=pad(view.normals, (n, 3)), view_dirs=pad(view.view_dirs, (n, 3)),
-                    object_index=pad(view.object_index, (n,)), geometry=geometry,
-                    visibility=visibility, kind="pixels")
+        return _padded_pixels(view, s)
     if view.kind != "image":
         raise DiffphongError("fit_batch: the camera cannot be free in a batch (every problem "
                              "would rasterize in every step); fit it with fitting.fit")
