@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -31,8 +32,6 @@ TEXTURE_KEYS = COLOUR_KEYS + ("shininess",)
 
 def _texels(x):
     """Texels as a float leaf: JAX arrays (traced or batched) as they are, others converted."""
-    import jax
-
     return x if isinstance(x, jax.Array) else jnp.asarray(x, dtype=jnp.result_type(float))
 
 
@@ -62,16 +61,9 @@ def is_varying(value) -> bool:
 def sample(texels: Float[Array, "Ht Wt C"], uv: Float[Array, "... 2"]) -> Float[Array, "... C"]:
     """Bilinear lookup of `texels` at texture coordinates `uv`, clamped to the edge texels'
     centres. Differentiable in the texels (and in uv between texel centres)."""
-    ht, wt = texels.shape[0], texels.shape[1]
-    x = jnp.clip(uv[..., 0] * wt - 0.5, 0.0, wt - 1.0)
-    y = jnp.clip((1.0 - uv[..., 1]) * ht - 0.5, 0.0, ht - 1.0)
-    j0 = jnp.clip(jnp.floor(x), 0, max(wt - 2, 0)).astype(jnp.int32)
-    i0 = jnp.clip(jnp.floor(y), 0, max(ht - 2, 0)).astype(jnp.int32)
-    fx, fy = (x - j0)[..., None], (y - i0)[..., None]
-    j1, i1 = jnp.minimum(j0 + 1, wt - 1), jnp.minimum(i0 + 1, ht - 1)
-    top = texels[i0, j0] * (1.0 - fx) + texels[i0, j1] * fx
-    bottom = texels[i1, j0] * (1.0 - fx) + texels[i1, j1] * fx
-    return top * (1.0 - fy) + bottom * fy
+    index, weight = bilinear_taps(texels.shape[:2], uv)
+    flat = texels.reshape(-1, texels.shape[-1])
+    return jnp.sum(flat[index] * weight[..., None], axis=-2)
 
 
 def bilinear_taps(shape: tuple[int, int], uv: np.ndarray | Array):
