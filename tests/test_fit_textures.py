@@ -235,3 +235,33 @@ def test_save_scene_writes_textures_beside_it_exactly(tmp_path):
     np.testing.assert_array_equal(np.asarray(back.objects[0].material.specular.texels), texels)
     np.testing.assert_array_equal(np.asarray(back.objects[0].material.diffuse.texels),
                                   np.asarray(scene.objects[0].material.diffuse.texels))
+
+
+@pytest.mark.slow  # a synth dataset and a fit through the command line (~20 s)
+def test_fit_command_writes_the_texture_its_standard_errors_and_mask(tmp_path):
+    import json
+
+    from data_synth import write_dataset
+    from diffphong_apps.cli import main
+
+    write_dataset(tmp_path / "data", 1, 0, width=48, height=48, textured="noise",
+                  texture_size=8, progress=False)
+    folder = tmp_path / "data" / "scene_0000"
+    out = tmp_path / "fitted.json"
+    assert main(["fit", str(folder / "scene.json"), str(folder / "target.exr"), "--free",
+                 "diffuse", "-o", str(out), "--quiet"]) == 0
+    fit = json.loads(out.read_text())["fit"]
+    names = (fit["values"][KEY]["file"], fit["standard_errors"][KEY]["file"],
+             fit["unseen_masks"][KEY])
+    assert names == ("fitted.objects0.diffuse.exr", "fitted.objects0.diffuse.se.exr",
+                     "fitted.objects0.diffuse.unseen.png")
+    fitted = diffphong.read_image(tmp_path / names[0])
+    se = diffphong.read_image(tmp_path / names[1])
+    unseen = diffphong.read_image(tmp_path / names[2])[..., 0] > 0.5
+    truth = np.asarray(diffphong.load_scene(folder / "scene.json").objects[0].material
+                       .diffuse.texels)
+    assert 0 < unseen.sum() < unseen.size
+    assert np.all(np.isinf(se[unseen])) and np.all(np.isfinite(se[~unseen]))
+    # the truth's own scene: the texels alone are the one closed-form solve
+    np.testing.assert_allclose(fitted[~unseen], truth[~unseen], rtol=1e-3)
+    assert fit["standard_errors"][KEY]["unseen"] == int(unseen.sum()) * 3
