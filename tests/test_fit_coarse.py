@@ -63,3 +63,33 @@ def test_coarse_then_full_is_the_full_solution(small_stage, noise, tmp_path):
         se = fitting.uncertainty.analyse(problem, one)["standard_errors"]
         assert np.all(np.isfinite(se)) and np.all(se > 0)
         assert np.all(np.abs(x2 - x1) <= 0.1 * se), (np.abs(x2 - x1) / se)
+
+
+@pytest.mark.slow  # a hard shadowed scene of 16,000+ cached pixels (~20 s)
+def test_coarse_stage_thins_the_cached_shadow_visibility(tmp_path):
+    """With the light fixed, each pixel's visibility is cached beside its point: the coarse
+    stage keeps every k-th of both, and the fit recovers both reflectances exactly."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import diffphong
+    import fitting
+    from data_synth import write_scene
+    from data_synth.meshes import icosphere, plane
+
+    floor = plane(8.0)
+    floor = (floor[0][:, [0, 2, 1]] * [1.0, 1.0, -1.0] + [0.0, -0.8, 0.0], floor[1])
+    ball = icosphere(3)
+    scene = {"image": {"width": 160, "height": 160},
+             "camera": {"eye": [0, 2.0, 3.5], "target": [0, -0.4, 0], "fov_y_deg": 50},
+             "ambient_light": 0.1, "attenuation_k": 1.0, "shadows": True,
+             "lights": [{"position": [1.5, 2.5, 1.0], "intensity": 6.0}],
+             "objects": [{"mesh": "ball.obj", "material": {"diffuse": [0.7, 0.5, 0.3]}},
+                         {"mesh": "floor.obj", "material": {"diffuse": 0.5}}]}
+    path = write_scene(tmp_path, scene, {"ball.obj": (ball[0] * 0.6, ball[1]), "floor.obj": floor})
+    truth = diffphong.load_scene(path)
+    start = eqx.tree_at(lambda s: s.objects[1].material.diffuse, truth, jnp.full(3, 0.3))
+    result = fitting.fit(start, diffphong.render(truth), "objects[0].diffuse,objects[1].diffuse")
+    assert result.success and result.coarse_iterations > 0
+    np.testing.assert_allclose(result.values["objects[0].diffuse"], [0.7, 0.5, 0.3], rtol=1e-5)
+    np.testing.assert_allclose(result.values["objects[1].diffuse"], [0.5] * 3, rtol=1e-5)
