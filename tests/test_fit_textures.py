@@ -25,12 +25,13 @@ FREE = "diffuse,specular,shininess,light_position"
 KEY = "objects[0].diffuse"
 
 
-def _ball(folder, size=64, texture_size=8, views=2, **start):
+def _ball(folder, size=64, texture_size=8, views=2, render=True, **start):
     truths, starts, texels = textured_ball(str(folder), size=size, texture_size=texture_size,
                                            views=views, start=start or None)
     load = lambda name, k: diffphong.load_scene(os.path.join(folder, f"{name}_{k}.json"))  # noqa: E731
     scenes = [load("start", k) for k in range(views)]
-    targets = [np.asarray(diffphong.render(load("truth", k))) for k in range(views)]
+    targets = [np.asarray(diffphong.render(load("truth", k))) if render else
+               np.zeros((size, size, 3)) for k in range(views)]
     return scenes, targets, texels
 
 
@@ -167,7 +168,7 @@ def test_texel_standard_errors_are_calibrated(tmp_path):
 
 
 def test_bad_texture_fits_are_refused(tmp_path):
-    scenes, targets, _ = _ball(tmp_path, size=32, texture_size=4, views=1)
+    scenes, targets, _ = _ball(tmp_path, size=32, texture_size=4, views=1, render=False)
     with pytest.raises(DiffphongError, match="solver"):
         fitting.fit(scenes, targets, FREE, solver="bfgs")
     soft = [s.__class__(**{**{f: getattr(s, f) for f in s.__dataclass_fields__},
@@ -220,7 +221,7 @@ def test_save_scene_writes_textures_beside_it_exactly(tmp_path):
     bit for bit; one made in Python has no file until save_scene writes it."""
     import equinox as eqx
 
-    _ball(tmp_path, size=16, texture_size=4, views=1)
+    _ball(tmp_path, size=16, texture_size=4, views=1, render=False)
     scene = diffphong.load_scene(os.path.join(tmp_path, "truth_0.json"))
     texels = np.random.default_rng(0).uniform(0.0, 1.0, (3, 5, 3)).astype(np.float32)
     scene = eqx.tree_at(lambda s: s.objects[0].material.specular, scene, diffphong.Texture(texels))
