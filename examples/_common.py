@@ -76,16 +76,22 @@ def setup_path() -> None:
 
 def image_row(images, titles, path: str, scale: float = 2.2) -> None:
     """Writes linear images side by side with titles as one PNG."""
+    image_grid(images, titles, path, columns=len(images), scale=scale)
+
+def image_grid(images, titles, path: str, columns: int, scale: float = 2.2) -> None:
+    """Writes linear images with titles as one PNG, `columns` to a row."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(images), figsize=(scale * len(images), scale + 0.3),
+    rows = -(-len(images) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(scale * columns, (scale + 0.3) * rows),
                              dpi=100, squeeze=False, layout="constrained")
-    for ax, image, title in zip(axes[0], images, titles):
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, image, title in zip(axes.ravel(), images, titles):
         ax.imshow(srgb(image), interpolation="nearest")
         ax.set_title(title, fontsize=8)
-        ax.axis("off")
     save_figure(fig, path)
     plt.close(fig)
 

@@ -144,7 +144,7 @@ def main(argv=None) -> dict:
         label = f"{c['name']} {c['side']}"
         images += [c["target"], c["start"], c["fitted"], 0.5 + 10 * (c["fitted"] - c["target"])]
         titles += [f"Mitsuba: {label}", "start", "fitted", "10 x (fitted - Mitsuba) + 0.5"]
-    _grid(images, titles, figure, columns=4)
+    _common.image_grid(images, titles, figure, columns=4)
     print(f"wrote {figure}")
     checks = _common.Checks()
     for c in cases:
@@ -158,23 +158,6 @@ def main(argv=None) -> dict:
     ok = checks.report()
     return {"cases": [{k: v for k, v in c.items() if k not in ("target", "start", "fitted")}
                       for c in cases], "checks": checks.items, "ok": ok, "figure": figure}
-
-
-def _grid(images, titles, path: str, columns: int, scale: float = 2.2) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = -(-len(images) // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(scale * columns, (scale + 0.3) * rows),
-                             dpi=100, squeeze=False, layout="constrained")
-    for ax in axes.ravel():
-        ax.axis("off")
-    for ax, image, title in zip(axes.ravel(), images, titles):
-        ax.imshow(_common.srgb(image), interpolation="nearest")
-        ax.set_title(title, fontsize=8)
-    _common.save_figure(fig, path)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -143,10 +143,11 @@ def main(argv=None) -> dict:
     cases = [fit_case(folder, target, side, supersampling, shadows) for shadows in (True, False)]
     on, off = cases
     figure = os.path.join(args.out, "fit_mitsuba_shadow.png")
-    _grid([target, on["start"], on["fitted"], 0.5 + 10 * (on["fitted"] - target),
-           off["fitted"], 0.5 + 10 * (off["fitted"] - target)],
-          ["Mitsuba (target)", "start", "fitted, shadows on", "10 x (fitted - Mitsuba) + 0.5",
-           "fitted, shadows off", "10 x (fitted - Mitsuba) + 0.5"], figure, columns=3)
+    _common.image_grid(
+        [target, on["start"], on["fitted"], 0.5 + 10 * (on["fitted"] - target),
+         off["fitted"], 0.5 + 10 * (off["fitted"] - target)],
+        ["Mitsuba (target)", "start", "fitted, shadows on", "10 x (fitted - Mitsuba) + 0.5",
+         "fitted, shadows off", "10 x (fitted - Mitsuba) + 0.5"], figure, columns=3, scale=2.4)
     print(f"wrote {figure}")
     checks = _common.Checks()
     checks.true("shadows on: did the fit converge?", on["result"] == "successful")
@@ -162,23 +163,6 @@ def main(argv=None) -> dict:
     return {"cases": [{k: v for k, v in c.items() if k not in ("start", "fitted")}
                       for c in cases], "checks": checks.items, "ok": ok, "figure": figure,
             "mitsuba_seconds": seconds}
-
-
-def _grid(images, titles, path: str, columns: int, scale: float = 2.4) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = -(-len(images) // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(scale * columns, (scale + 0.3) * rows),
-                             dpi=100, squeeze=False, layout="constrained")
-    for ax in axes.ravel():
-        ax.axis("off")
-    for ax, image, title in zip(axes.ravel(), images, titles):
-        ax.imshow(_common.srgb(image), interpolation="nearest")
-        ax.set_title(title, fontsize=8)
-    _common.save_figure(fig, path)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -150,6 +150,12 @@ def texture_problem(scenes: Sequence[Scene], targets, free, masks=None, weights=
     from .fitter import check_inputs  # fitter dispatches here: imported when called
 
     scenes, targets, sqrt_w = check_inputs(scenes, targets, masks, weights, "lm", 1, 0)
+    return _prepared(scenes, targets, sqrt_w, free)
+
+
+def _prepared(scenes, targets, sqrt_w, free):
+    """(problem, units, theta, texels) of checked inputs: the free textures split from the
+    other free numbers, the cached problem, and the start of both."""
     units, rest = split_free(free, scenes)
     _check_scenes(scenes, units)
     layout = make_layout(rest, scenes) if rest else Layout((), ())
@@ -238,14 +244,8 @@ def _moved(texels, changes):
 def _fit_textures(scenes, targets, sqrt_w, free, max_steps, rtol, progress) -> FitResult:
     caches.listen_for_compiles()
     start, t0 = time.perf_counter(), time.time()
-    units, rest = split_free(free, scenes)
-    _check_scenes(scenes, units)
-    layout = make_layout(rest, scenes) if rest else Layout((), ())
-    problem = build_problem(scenes, targets, layout, sqrt_w)
-    theta = jnp.asarray(to_theta(layout, scenes[0]) if layout.size else np.zeros(0),
-                        jnp.result_type(float))
-    texels = [jnp.asarray(getattr(scenes[0].objects[u.index].material, u.field).texels)
-              for u in units]
+    problem, units, theta, texels = _prepared(scenes, targets, sqrt_w, free)
+    layout = problem.layout
     count = float(sum(np.count_nonzero(w) for w in sqrt_w))
     history: list = []
     solve_start = time.perf_counter()

@@ -232,3 +232,16 @@ def run_worker(spec: dict, timeout: float = 900.0) -> dict:
         tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
         return {"error": f"exit {proc.returncode}: {tail[:200]}"}
     return json.loads(lines[-1])
+
+
+def save_plot(fig, path: str, dpi: int = 120) -> str:
+    """Writes a matplotlib figure as PNG atomically (never a half-written file), closes it,
+    and returns the path."""
+    import matplotlib.pyplot as plt
+
+    from diffphong.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return path

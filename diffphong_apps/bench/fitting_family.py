@@ -24,7 +24,7 @@ import dataclasses
 import numpy as np
 
 from . import common
-from .common import Table, time_call
+from .common import Table, time_call, save_plot
 
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
 THRESHOLDS = (1e-2, 1e-3, 1e-4)
@@ -286,7 +286,7 @@ def plot(tables, folder) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from diffphong.atomic import atomic_path, atomic_write_text
+    from diffphong.atomic import atomic_write_text
 
     table = next((t for t in tables if t.name == "fitting"), None)
     if table is None or not getattr(table, "curves", None):
@@ -322,9 +322,7 @@ def plot(tables, folder) -> list[str]:
         ax.legend(fontsize=7)
     fig.tight_layout()
     path = f"{folder}/fitting.png"
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_plot(fig, path, dpi=110)
     rows = ["size,noise,solver,point,seconds,max_rel_error"]
     for c in curves:
         name = c["solver"] + (f" (lr {c['learning_rate']:g})" if c["solver"] == "adam" else "")

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import common
-from .common import Table, sphere_mesh
+from .common import Table, sphere_mesh, save_plot
 
 #: maximum relative parameter errors at which the time is reported
 THRESHOLDS = (1e-1, 1e-2, 1e-3, 1e-4)
@@ -362,8 +362,6 @@ def plot(tables, out_dir) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from diffphong.atomic import atomic_path
-
     table = next(t for t in tables if t.name == "mitsuba_fit")
     curves = getattr(table, "curves", None)
     if not curves or curves["ours"] is None:
@@ -389,7 +387,5 @@ def plot(tables, out_dir) -> list[str]:
     ax.set_title("Recovering reflectance and a point light: error against time")
     ax.legend(fontsize=8)
     path = os.path.join(out_dir, "mitsuba_fit.png")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
+    save_plot(fig, path, dpi=120)
     return [path]

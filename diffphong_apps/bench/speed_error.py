@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 
-from .common import Table, sphere_scene, time_call
+from .common import Table, sphere_scene, time_call, save_plot
 
 
 def _x64(on: bool):
@@ -119,9 +119,6 @@ def plot(tables, folder):
     ax.set_xlabel("ms per frame")
     ax.set_ylabel("RMSE against the converged reference")
     ax.legend()
-    from diffphong.atomic import atomic_path
     path = f"{folder}/speed_error.png"
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
+    save_plot(fig, path, dpi=120)
     return [path]

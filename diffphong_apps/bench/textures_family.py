@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from .common import Table
+from .common import Table, save_plot
 
 #: the issue's targets: seen texels within 1e-3 (noise-free) in 10 s after compilation;
 #: 95% intervals holding 90-99% of them with noise 0.01
@@ -143,8 +143,6 @@ def plot(tables, folder):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from diffphong.atomic import atomic_path
-
     table = next(t for t in tables if t.name == "textures")
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for label in dict.fromkeys(r[0] for r in table.rows):
@@ -161,7 +159,5 @@ def plot(tables, folder):
     ax.set_ylabel("relative error of the seen texels")
     ax.legend(fontsize=7)
     path = os.path.join(folder, "textures.png")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
+    save_plot(fig, path, dpi=120)
     return [path]
