@@ -1,7 +1,8 @@
 """The light's view of the shadow rays (diffphong/shadows.py): a cube map of GRID x GRID
 tiles a face around each point light, every triangle boxed into the tiles it can shadow
 (`face_boxes`, `bin_faces`, with the camera's sort-based binning), points into their tile
-(`point_tiles`), and the host-side count of what the binning needs (`host_needs`)."""
+(`point_tiles`, `points_setup`) and ordered by their work (`by_work`), and the host-side
+count of what the binning needs (`host_needs`)."""
 
 from __future__ import annotations
 
@@ -49,6 +50,11 @@ COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
 MAX_WIDTH = 1e-3
 #: soft slots when nothing has been counted yet
 DEFAULT_SLOTS = 8
+#: triangles boxed into more than BIG_TILES tiles (a ground plane under the light) are not
+#: binned: up to BIG_SLOTS of the largest are tested by every point instead (any others are
+#: binned as usual, so nothing overflows)
+BIG_TILES = 512
+BIG_SLOTS = 8
 
 
 def default_bias(vertices: np.ndarray) -> float:
@@ -210,7 +216,10 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
         dirs = vertices[faces] - np.asarray(light.position, np.float64)
         _, box, fast = _fast_boxes(dirs, margin, np)
         general = face_boxes(dirs[~fast], margin, np)
-        total = int(pair_count(*box, fast, xp=np).sum()) + int(pair_count(*general, xp=np).sum())
+        per_face = pair_count(*box, fast, xp=np).astype(np.int64)
+        per_face[~fast] += pair_count(*general, xp=np).sum(0)
+        big = per_face[per_face > BIG_TILES][:BIG_SLOTS]  # the first in bound order
+        total = int(per_face.sum()) - int(big.sum())
         pairs, wide = max(pairs, total), max(wide, int(np.sum(~fast)))
     return pairs, wide
 
@@ -235,6 +244,9 @@ class Bins(eqx.Module):
     bound: Array  # (pairs,) a lower bound of the distance from the light to the face
     needed: Array  # () pairs needed
     wide_needed: Array  # () triangles of the general path
+    big_face: Array  # (BIG_SLOTS,) the triangles tested by every point, not binned
+    big_bound: Array  # (BIG_SLOTS,) their distance bounds
+    big_used: Array  # (BIG_SLOTS,) which of the slots hold one
 
 
 def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
@@ -262,6 +274,17 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
                                  jnp.tile(wide.astype(jnp.int32), 6)])
     span = tx1 - tx0 + 1
     count = pair_count(tx0, tx1, ty0, ty1, ok)
+    # the first BIG_SLOTS triangles of more than BIG_TILES tiles go to the big list, their
+    # pairs out of the binning (the others are binned as usual)
+    general_total = count[num_faces:].reshape(6, wide_capacity).sum(0)
+    flags = jnp.concatenate([count[:num_faces] > BIG_TILES, general_total > BIG_TILES])
+    chosen = flags & (jnp.cumsum(flags) <= BIG_SLOTS)
+    (slot,) = jnp.nonzero(chosen, size=BIG_SLOTS, fill_value=0)
+    big_used = jnp.arange(BIG_SLOTS) < jnp.sum(chosen)
+    big = jnp.where(slot < num_faces, slot, wide[jnp.maximum(slot - num_faces, 0)])
+    drop = jnp.concatenate([chosen[:num_faces], jnp.tile(chosen[num_faces:], 6)])
+    ok = ok & ~drop
+    count = jnp.where(drop, 0, count)
     ends = jnp.cumsum(count)
     total = ends[-1]
     num_tiles = 6 * GRID * GRID
@@ -286,4 +309,63 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     needed = jnp.concatenate([needed, jnp.zeros((1,), jnp.int32)])
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
     return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
-                needed=total, wide_needed=wide_needed)
+                needed=total, wide_needed=wide_needed, big_face=order[big],
+                big_bound=bound[big], big_used=big_used)
+
+
+# ----------------------------------------------------------------------------- points
+
+
+def by_work(counts: Array):
+    """Points ordered by their count of candidates, busiest first, padded to whole chunks,
+    and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""
+    n = counts.shape[0]
+    chunks = -(-n // CHUNK)
+    top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
+    _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
+                           top, n - 1)
+    pad = chunks * CHUNK - n
+    order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
+    work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
+    return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
+
+
+def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
+    """What both loops need: the bins, each point's direction and distance from the light,
+    its tile's start and count, the distance within which a triangle may shade it, and the
+    work order. Hard: a point's count is only its tile's triangles nearer than that distance
+    (`nearer`): the loop tests no others, and the work order groups points of similar work."""
+    capacity, wide_capacity = caps
+    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
+    q = points - light_position
+    d = jnp.sqrt(jnp.sum(q * q, -1))
+    tile = point_tiles(q)
+    limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
+    first = bins.start[tile]
+    valid = valid & (d > 2 * bias)
+    counts = jnp.where(valid, bins.count[tile], 0)
+    if not soft:
+        counts = nearer(bins, first, counts, limit, capacity)
+    return bins, q, d, first, limit, valid, counts
+
+
+def nearer(bins, first, counts, limit, capacity):
+    """Per point, how many of its tile's triangles (a run of `counts` from `first`, bounds
+    ascending) have a distance bound below `limit`: a binary search in the run."""
+    def step(state):
+        lo, hi = state
+        mid = (lo + hi) // 2
+        below = bins.bound[jnp.minimum(first + mid, capacity - 1)] < limit
+        go = lo < hi
+        return jnp.where(go & below, mid + 1, lo), jnp.where(go & ~below, mid, hi)
+
+    lo, _ = jax.lax.while_loop(lambda s: jnp.any(s[0] < s[1]), step,
+                               (jnp.zeros_like(counts), counts))
+    return lo
+
+
+def candidates(bins, base, cnt, limit, j, capacity):
+    """The j-th triangle of each point's tile, and whether it is near enough to count (a
+    tile's triangles come nearest first, so a point is done at its first that is not)."""
+    slot = jnp.minimum(base + j, capacity - 1)
+    return bins.face[slot], (j < cnt) & (bins.bound[slot] < limit)

@@ -14,18 +14,11 @@ the frustum, its edges' crossings of the frustum's four planes, and the frustum'
 rays where they meet the triangle). (tile, triangle) pairs are sorted, as the camera's binning
 does (`raster._sort_pairs`), and each point is tested, with the page's ray-triangle test, only
 against the triangles of its tile. The frusta are widened a little, and the boxes too, so that
-rounding never loses a triangle: binning only chooses which exact tests run.
+rounding never loses a triangle: binning only chooses which exact tests run. Up to BIG_SLOTS
+triangles whose boxes cover more than BIG_TILES tiles (a ground plane under the light) are not
+binned: every point tests them, before its tile's, and a point they shadow tests no more.
 
-Soft visibility (soft mode): `prod_j (1 - D_j)` over the triangles j whose plane the segment
-from the light to P meets within the same window (at `light + lam_j (P - light)`), with the
-coverage `D_j = sigmoid(delta_j * s_j^2 * c_j^2 / width)`: c_j is the chordal distance, on
-the unit sphere of directions around the light, from P's direction to the spherical triangle
-of j's corners, delta_j = +1 inside and -1 outside, and s_j = max(1, lam_j / (1 - lam_j))
-measures an occluder nearer to P than to the light as seen from P (docs/SCENE_FORMAT.md).
-The same binning with a margin (s_j >= 1 only shrinks it) finds the triangles of coverage
-above 1e-4; up to `slots` of them per point are kept (more is an overflow, reported as the
-camera's binning reports one) and their coverage is recomputed differentiably, so gradients
-reach the light, the occluders' vertices and the receiver.
+Soft visibility (soft mode) is diffphong/soft_shadows.py.
 
 Capacities (the number of (tile, triangle) pairs, of triangles not inside one cube face, the
 soft slots per point) are static; the needs come back with the rasterizer's `RasterStats`, so `render` grows them like its own.
@@ -39,13 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .raster import _sort_pairs
-
 from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable as shadows.*)
     BOUND_LEVELS, CHUNK, COVERAGE_LOGIT, COVERAGE_MIN, DEFAULT_SLOTS, GRID, MAX_WIDTH, SLACK,
-    Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces, default_bias,
-    distance_bounds, face_boxes, host_needs, pair_count, point_tiles, soft_margin, _cross,
-    _dot, _unit)
+    Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces, by_work, default_bias,
+    distance_bounds, face_boxes, host_needs, nearer, pair_count, point_tiles, points_setup,
+    soft_margin)
+from .soft_shadows import coverage_terms, sharpening, soft_visibility  # noqa: F401
 
 
 # ----------------------------------------------------------------------------- hard
@@ -70,59 +62,23 @@ def _segment_hits(origin, direction, lo, hi, tri):
     return ok & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > lo) & (t < hi)
 
 
-def _by_work(counts: Array):
-    """Points ordered by their count of candidates, busiest first, padded to whole chunks,
-    and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""
-    n = counts.shape[0]
-    chunks = -(-n // CHUNK)
-    top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
-    _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
-                           top, n - 1)
-    pad = chunks * CHUNK - n
-    order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
-    work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
-    return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
+def _big_hits(bins, points, valid, direction, d, limit, bias, table):
+    """Whether each point's ray meets one of the big triangles (`Bins.big_face`), which every
+    point tests, by a loop over the big triangles in use."""
+    origin = [points[:, i] for i in range(3)]
+    dirn = [direction[:, i] for i in range(3)]
 
+    def one(state):
+        b, hit = state
+        face = bins.big_face[b]
+        tri = [jnp.broadcast_to(table[face, i], d.shape) for i in range(9)]
+        near = valid & (bins.big_bound[b] < limit)
+        return b + 1, hit | (near & _segment_hits(origin, dirn, bias, d - bias, tri))
 
-def _points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
-    """What both loops need: the bins, each point's direction and distance from the light,
-    its tile's start and count, the distance within which a triangle may shade it, and the
-    work order. Hard: a point's count is only its tile's triangles nearer than that distance
-    (`_nearer`): the loop tests no others, and the work order groups points of similar work."""
-    capacity, wide_capacity = caps
-    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
-    q = points - light_position
-    d = jnp.sqrt(jnp.sum(q * q, -1))
-    tile = point_tiles(q)
-    limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
-    first = bins.start[tile]
-    counts = jnp.where(valid & (d > 2 * bias), bins.count[tile], 0)
-    if not soft:
-        counts = _nearer(bins, first, counts, limit, capacity)
-    order, work, chunk_max = _by_work(counts)
-    return bins, q, d, first, limit, order, work, chunk_max
-
-
-def _nearer(bins, first, counts, limit, capacity):
-    """Per point, how many of its tile's triangles (a run of `counts` from `first`, bounds
-    ascending) have a distance bound below `limit`: a binary search in the run."""
-    def step(state):
-        lo, hi = state
-        mid = (lo + hi) // 2
-        below = bins.bound[jnp.minimum(first + mid, capacity - 1)] < limit
-        go = lo < hi
-        return jnp.where(go & below, mid + 1, lo), jnp.where(go & ~below, mid, hi)
-
-    lo, _ = jax.lax.while_loop(lambda s: jnp.any(s[0] < s[1]), step,
-                               (jnp.zeros_like(counts), counts))
-    return lo
-
-
-def _candidates(bins, base, cnt, limit, j, capacity):
-    """The j-th triangle of each point's tile, and whether it is near enough to count (a
-    tile's triangles come nearest first, so a point is done at its first that is not)."""
-    slot = jnp.minimum(base + j, capacity - 1)
-    return bins.face[slot], (j < cnt) & (bins.bound[slot] < limit)
+    used = jnp.sum(bins.big_used)
+    _, hit = jax.lax.while_loop(lambda s: s[0] < used, one,
+                                (jnp.int32(0), jnp.zeros(d.shape, bool)))
+    return hit
 
 
 def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
@@ -131,10 +87,13 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
-    bins, q, d, first, limit, order, work, chunk_max = _points_setup(
+    bins, q, d, first, limit, valid, counts = points_setup(
         points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False)
     table = tri.reshape(-1, 9)
     direction = -q / jnp.where(d > 0, d, 1.0)[:, None]
+    big = _big_hits(bins, points, valid, direction, d, limit, bias, table)
+    # a point a big triangle shadows needs no tile test
+    order, work, chunk_max = by_work(jnp.where(big, 0, counts))
 
     def one_chunk(c, hit):
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
@@ -159,120 +118,11 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
             (jnp.int32(0), jnp.zeros(CHUNK, bool), jnp.bool_(True)))
         return hit.at[ids].max(chunk_hit)
 
-    hit = jnp.zeros(points.shape[0], bool)
+    hit = big
     _, hit = jax.lax.while_loop(
         lambda s: (s[0] < chunk_max.shape[0]) & (chunk_max[jnp.minimum(s[0], chunk_max.shape[0] - 1)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), hit))
     return hit, (bins.needed, bins.wide_needed)
-
-
-# ----------------------------------------------------------------------------- soft
-
-
-
-def coverage_terms(q, tri, light):
-    """For directions q (3 arrays) from the light and triangles (9 arrays of corners): the
-    signed squared chord (+ inside) from q's unit direction to the spherical triangle, the
-    line parameter lam of the triangle's plane on the segment light -> P (the ray's hit is at
-    light + lam q), and whether the triangle counts at all (nonzero area, plane not through
-    the light or parallel to q). Differentiable, finite for every input."""
-    a = tuple(tri[i] - light[i] for i in range(3))
-    b = tuple(tri[3 + i] - light[i] for i in range(3))
-    c = tuple(tri[6 + i] - light[i] for i in range(3))
-    normal = _cross(tuple(b[i] - a[i] for i in range(3)), tuple(c[i] - a[i] for i in range(3)))
-    det = _dot(a, _cross(b, c))
-    nq = _dot(normal, q)
-    area_ok = _dot(normal, normal) > 0
-    counts = area_ok & (det != 0) & (nq != 0)
-    lam = det / jnp.where(counts, nq, 1.0)
-    qh, ah, bh, ch = _unit(q), _unit(a), _unit(b), _unit(c)
-    sign = jnp.where(det >= 0, 1.0, -1.0)
-    inside = None
-    best = None
-    for u, v in ((ah, bh), (bh, ch), (ch, ah)):
-        n = _cross(u, v)
-        side = sign * _dot(qh, n) >= 0
-        inside = side if inside is None else inside & side
-        nh = _unit(n)
-        s = _dot(qh, nh)
-        proj = tuple(qh[i] - s * nh[i] for i in range(3))
-        within = (_dot(_cross(u, proj), n) >= 0) & (_dot(_cross(proj, v), n) >= 0)
-        root = jnp.sqrt(jnp.maximum(1.0 - s * s, 0.0))
-        to_arc = 2.0 * s * s / (1.0 + root)  # |qh - proj/|proj||^2 without cancellation
-        ends = jnp.minimum(sum((qh[i] - u[i]) ** 2 for i in range(3)),
-                           sum((qh[i] - v[i]) ** 2 for i in range(3)))
-        chord2 = jnp.where(within & (_dot(n, n) > 0), to_arc, ends)
-        best = chord2 if best is None else jnp.minimum(best, chord2)
-    return jnp.where(inside, best, -best), lam, counts
-
-
-def _sigmoid(x):
-    return jax.nn.sigmoid(x)
-
-
-def sharpening(lam, inside):
-    """`max(1, lam / (1 - lam))^2`: an occluder nearer to the point than to the light (lam >
-    1/2) is seen from the point, where its angle is lam / (1 - lam) times the light's: its
-    shadow sharpens as it nears the receiver (an area light's penumbra), so that a receiver's
-    own neighbouring faces cast none. 1 elsewhere (the margin of the binning holds)."""
-    lam = jnp.where(inside, lam, 0.5)
-    ratio = jnp.maximum(lam / (1.0 - lam), 1.0)
-    return ratio * ratio
-
-
-def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
-    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed."""
-    tri = vertices[faces]
-    sg = jax.lax.stop_gradient
-    s_points, s_light, s_tri, s_bias, s_width = (sg(a) for a in (points, light_position, tri,
-                                                                 bias, width))
-    capacity = caps[0]
-    bins, q_all, d, first, limit, order, work, chunk_max = _points_setup(
-        s_points, valid, s_light, s_tri, s_bias, soft_margin(s_width), caps, True)
-    table = s_tri.reshape(-1, 9)
-    threshold = -s_width * COVERAGE_LOGIT
-    none = jnp.int32(-1)
-    light = [s_light[i] for i in range(3)]
-
-    def one_chunk(c, state):
-        kept, used = state
-        ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
-        cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
-        base, near = first[ids], limit[ids]
-        q = [q_all[ids, i] for i in range(3)]
-        lam_lo, lam_hi = s_bias / d[ids], 1.0 - s_bias / d[ids]
-
-        def one(carry):
-            j, buf, n, _ = carry
-            face, live = _candidates(bins, base, cnt, near, j, capacity)
-            signed, lam, ok = coverage_terms(q, [table[face, i] for i in range(9)], light)
-            inside = live & ok & (lam > lam_lo) & (lam < lam_hi)
-            take = inside & (signed * sharpening(lam, inside) > threshold)
-            buf = tuple(jnp.where(take & (n == s), face, b) for s, b in enumerate(buf))
-            return j + 1, buf, n + take, jnp.any(live)
-
-        init = (jnp.int32(0), tuple(jnp.full(CHUNK, none) for _ in range(slots)),
-                jnp.zeros(CHUNK, jnp.int32), jnp.bool_(True))
-        _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c]) & s[3], one, init)
-        kept = kept.at[ids].set(jnp.stack(buf, -1))
-        return kept, used.at[ids].max(n)
-
-    kept = jnp.full((points.shape[0], slots), none)
-    used = jnp.zeros(points.shape[0], jnp.int32)
-    _, (kept, used) = jax.lax.while_loop(
-        lambda s: (s[0] < chunk_max.shape[0]) & (chunk_max[jnp.minimum(s[0], chunk_max.shape[0] - 1)] > 0),
-        lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), (kept, used)))
-    # the kept triangles' coverage, differentiably (in the receiver, the occluder, the light)
-    occ = tri[jnp.maximum(kept, 0)]  # (N, S, 3, 3)
-    q = [points[:, None, i] - light_position[i] for i in range(3)]
-    signed, lam, ok = coverage_terms(q, [occ[..., i // 3, i % 3] for i in range(9)],
-                                     [light_position[i] for i in range(3)])
-    dd = jnp.maximum(d, 1e-30)[:, None]
-    take = (kept >= 0) & ok & (sg(lam) > s_bias / dd) & (sg(lam) < 1.0 - s_bias / dd)
-    # double where: a dropped slot's coverage is neither used nor differentiated
-    x = jnp.where(take, signed * sharpening(lam, take), 0.0) / width
-    cover = jnp.where(take, jax.nn.sigmoid(x), 0.0)
-    return jnp.prod(1.0 - cover, -1), (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
 
 
 # ----------------------------------------------------------------------------- shading

@@ -1,0 +1,142 @@
+"""Soft shadows (soft mode; docs/SCENE_FORMAT.md, "Shadows"): a smooth visibility of the
+occluders, binned in the light's view as the hard shadow rays are (diffphong/shadows.py).
+
+Soft visibility: `prod_j (1 - D_j)` over the triangles j whose plane the segment from the
+light to P meets within the hard window (at `light + lam_j (P - light)`), with the coverage
+`D_j = sigmoid(delta_j * s_j^2 * c_j^2 / width)`: c_j is the chordal distance, on the unit
+sphere of directions around the light, from P's direction to the spherical triangle of j's
+corners, delta_j = +1 inside and -1 outside, and s_j = max(1, lam_j / (1 - lam_j)) measures an
+occluder nearer to P than to the light as seen from P. The same binning with a margin (s_j >= 1
+only shrinks it) finds the triangles of coverage above 1e-4; up to `slots` of them per point
+are kept (more is an overflow, reported as the camera's binning reports one) and their
+coverage is recomputed differentiably, so gradients reach the light, the occluders' vertices
+and the receiver.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .shadow_binning import (CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, by_work, candidates,
+                             points_setup, soft_margin)
+
+
+def coverage_terms(q, tri, light):
+    """For directions q (3 arrays) from the light and triangles (9 arrays of corners): the
+    signed squared chord (+ inside) from q's unit direction to the spherical triangle, the
+    line parameter lam of the triangle's plane on the segment light -> P (the ray's hit is at
+    light + lam q), and whether the triangle counts at all (nonzero area, plane not through
+    the light or parallel to q). Differentiable, finite for every input."""
+    a = tuple(tri[i] - light[i] for i in range(3))
+    b = tuple(tri[3 + i] - light[i] for i in range(3))
+    c = tuple(tri[6 + i] - light[i] for i in range(3))
+    normal = _cross(tuple(b[i] - a[i] for i in range(3)), tuple(c[i] - a[i] for i in range(3)))
+    det = _dot(a, _cross(b, c))
+    nq = _dot(normal, q)
+    area_ok = _dot(normal, normal) > 0
+    counts = area_ok & (det != 0) & (nq != 0)
+    lam = det / jnp.where(counts, nq, 1.0)
+    qh, ah, bh, ch = _unit(q), _unit(a), _unit(b), _unit(c)
+    sign = jnp.where(det >= 0, 1.0, -1.0)
+    inside = None
+    best = None
+    for u, v in ((ah, bh), (bh, ch), (ch, ah)):
+        n = _cross(u, v)
+        side = sign * _dot(qh, n) >= 0
+        inside = side if inside is None else inside & side
+        nh = _unit(n)
+        s = _dot(qh, nh)
+        proj = tuple(qh[i] - s * nh[i] for i in range(3))
+        within = (_dot(_cross(u, proj), n) >= 0) & (_dot(_cross(proj, v), n) >= 0)
+        root = jnp.sqrt(jnp.maximum(1.0 - s * s, 0.0))
+        to_arc = 2.0 * s * s / (1.0 + root)  # |qh - proj/|proj||^2 without cancellation
+        ends = jnp.minimum(sum((qh[i] - u[i]) ** 2 for i in range(3)),
+                           sum((qh[i] - v[i]) ** 2 for i in range(3)))
+        chord2 = jnp.where(within & (_dot(n, n) > 0), to_arc, ends)
+        best = chord2 if best is None else jnp.minimum(best, chord2)
+    return jnp.where(inside, best, -best), lam, counts
+
+
+def _sigmoid(x):
+    return jax.nn.sigmoid(x)
+
+
+def sharpening(lam, inside):
+    """`max(1, lam / (1 - lam))^2`: an occluder nearer to the point than to the light (lam >
+    1/2) is seen from the point, where its angle is lam / (1 - lam) times the light's: its
+    shadow sharpens as it nears the receiver (an area light's penumbra), so that a receiver's
+    own neighbouring faces cast none. 1 elsewhere (the margin of the binning holds)."""
+    lam = jnp.where(inside, lam, 0.5)
+    ratio = jnp.maximum(lam / (1.0 - lam), 1.0)
+    return ratio * ratio
+
+
+def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
+    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed."""
+    tri = vertices[faces]
+    sg = jax.lax.stop_gradient
+    s_points, s_light, s_tri, s_bias, s_width = (sg(a) for a in (points, light_position, tri,
+                                                                 bias, width))
+    capacity = caps[0]
+    bins, q_all, d, first, limit, valid, counts = points_setup(
+        s_points, valid, s_light, s_tri, s_bias, soft_margin(s_width), caps, True)
+    order, work, chunk_max = by_work(counts)
+    table = s_tri.reshape(-1, 9)
+    threshold = -s_width * COVERAGE_LOGIT
+    none = jnp.int32(-1)
+    light = [s_light[i] for i in range(3)]
+    big_used = jnp.sum(bins.big_used)
+
+    def one_chunk(c, state):
+        kept, used = state
+        ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
+        cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
+        base, near, ok_point = first[ids], limit[ids], valid[ids]
+        q = [q_all[ids, i] for i in range(3)]
+        lam_lo, lam_hi = s_bias / d[ids], 1.0 - s_bias / d[ids]
+
+        def keep(face, live, buf, n):
+            signed, lam, ok = coverage_terms(q, [table[face, i] for i in range(9)], light)
+            inside = live & ok & (lam > lam_lo) & (lam < lam_hi)
+            take = inside & (signed * sharpening(lam, inside) > threshold)
+            buf = tuple(jnp.where(take & (n == s), face, b) for s, b in enumerate(buf))
+            return buf, n + take
+
+        def one(carry):
+            j, buf, n, _ = carry
+            face, live = candidates(bins, base, cnt, near, j, capacity)
+            buf, n = keep(face, live, buf, n)
+            return j + 1, buf, n, jnp.any(live)
+
+        def one_big(carry):  # the big triangles, which every point tests
+            b, buf, n = carry
+            face = jnp.broadcast_to(bins.big_face[b], ids.shape)
+            buf, n = keep(face, ok_point & (bins.big_bound[b] < near), buf, n)
+            return b + 1, buf, n
+
+        init = (jnp.int32(0), tuple(jnp.full(CHUNK, none) for _ in range(slots)),
+                jnp.zeros(CHUNK, jnp.int32))
+        _, buf, n = jax.lax.while_loop(lambda s: s[0] < big_used, one_big, init)
+        _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c]) & s[3], one,
+                                          (jnp.int32(0), buf, n, jnp.bool_(True)))
+        kept = kept.at[ids].set(jnp.stack(buf, -1))
+        return kept, used.at[ids].max(n)
+
+    kept = jnp.full((points.shape[0], slots), none)
+    used = jnp.zeros(points.shape[0], jnp.int32)
+    last = chunk_max.shape[0] - 1
+    _, (kept, used) = jax.lax.while_loop(  # every chunk where big triangles are in use
+        lambda s: (s[0] <= last) & ((chunk_max[jnp.minimum(s[0], last)] > 0) | (big_used > 0)),
+        lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), (kept, used)))
+    # the kept triangles' coverage, differentiably (in the receiver, the occluder, the light)
+    occ = tri[jnp.maximum(kept, 0)]  # (N, S, 3, 3)
+    q = [points[:, None, i] - light_position[i] for i in range(3)]
+    signed, lam, ok = coverage_terms(q, [occ[..., i // 3, i % 3] for i in range(9)],
+                                     [light_position[i] for i in range(3)])
+    dd = jnp.maximum(d, 1e-30)[:, None]
+    take = (kept >= 0) & ok & (sg(lam) > s_bias / dd) & (sg(lam) < 1.0 - s_bias / dd)
+    # double where: a dropped slot's coverage is neither used nor differentiated
+    x = jnp.where(take, signed * sharpening(lam, take), 0.0) / width
+    cover = jnp.where(take, jax.nn.sigmoid(x), 0.0)
+    return jnp.prod(1.0 - cover, -1), (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
