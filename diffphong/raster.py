@@ -419,7 +419,8 @@ def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
     clip = caps.clip or bool(int(stats.crossing) > 0)
     shadow = caps[4:]
     if caps.shadow_pairs:  # grown as the rasterizer's, the soft slots to the next power of 2
-        shadow = (max(caps.shadow_pairs, _pow2(int(int(stats.shadow_pairs_needed) * 1.25) + 1)),
+        pairs_needed = int(int(stats.shadow_pairs_needed) * 1.25) + 1
+        shadow = (max(caps.shadow_pairs, _quarter_octave(pairs_needed)),
                   max(caps.shadow_wide, _pow2(int(int(stats.shadow_wide_needed) * 1.25) + 1)),
                   max(caps.shadow_slots, _pow2(int(stats.shadow_slots_needed))))
     return Capacities(pairs, per_tile, caps.tile, clip, *shadow)
@@ -427,3 +428,10 @@ def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
 
 def _pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
+
+
+def _quarter_octave(n: int) -> int:
+    """The smallest of 4, 5, 6 or 7 times a power of two that is at least n (>= 4): a
+    capacity at most 25% above n, for the arrays whose sort dominates (the shadow pairs)."""
+    shift = max(0, int(max(n, 4) - 1).bit_length() - 3)
+    return -(-max(n, 4) // (1 << shift)) << shift

@@ -185,7 +185,7 @@ def _shaded(scene: Scene, geometry: Geometry, points: Array, normals: Array, obj
     if scene.shadows is not None:
         if valid is None:  # every vertex or face centroid
             valid = jnp.ones(points.shape[:-1], bool)
-        visibility, need = shadows.visibilities(scene, geometry, points, valid)
+        visibility, need = shadows.visibilities(scene, geometry, points, valid, normals)
         needs.append(need)
     return phong(scene, points, normals, view_direction(scene.camera, points), object_index,
                  visibility, uv, colors)

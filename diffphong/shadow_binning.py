@@ -35,6 +35,15 @@ def _unit(a):
 #: keeps a tile and a triangle of a mesh of up to 65,536 faces in one 32-bit sort key
 #: (`_sort_tile_pairs`); finer tiles than 64 halve the ray tests of a 20k-face mesh's shadow
 GRID = 96
+#: the tiles per side for meshes of up to 32,768 faces (98,304 tiles, 17 bits: the key still
+#: fits), whose shadow rays test a quarter fewer triangles than at 96
+FINE_GRID = 128
+
+
+def grid_for(num_faces: int, soft: bool) -> int:
+    """The tiles per cube-face side for the shadow rays of a (padded) mesh of `num_faces`
+    faces: finer for hard shadows where the sort key allows (soft boxes are wide already)."""
+    return FINE_GRID if num_faces <= 1 << 15 and not soft else GRID
 #: levels of the distance bounds that order each tile's triangles
 BOUND_LEVELS = (1 << 15) - 1
 #: the frusta of the cube faces are widened by this much (face units), and every box too, so
@@ -94,7 +103,7 @@ def _corner_ray_hits(x, y, z, k, xp):
     return xp.stack(hits, -1)
 
 
-def face_boxes(dirs, margin, xp=jnp):
+def face_boxes(dirs, margin, xp=jnp, grid=GRID):
     """Per cube face (6) and triangle (F): the tile box [tx0, tx1] x [ty0, ty1] of the
     triangle's directions (corners `dirs` (F, 3, 3), light at the origin) widened by `margin`
     (radians), and whether it is on that face at all. NumPy (host counts) or JAX."""
@@ -125,17 +134,17 @@ def face_boxes(dirs, margin, xp=jnp):
     cv = xp.broadcast_to(xp.asarray([-1.0, 1.0, -1.0, 1.0]) * k, hits.shape)
     u, v, ok = (xp.concatenate(w, -1) for w in ((u, cu), (v, cv), (pok, hits)))
     any_ok = xp.any(ok, -1)
-    tile = lambda w: xp.clip(xp.floor((xp.where(any_ok, w, 0.0) + 1.0) * (GRID / 2.0)),
-                             0, GRID - 1).astype(np.int32)
+    tile = lambda w: xp.clip(xp.floor((xp.where(any_ok, w, 0.0) + 1.0) * (grid / 2.0)),
+                             0, grid - 1).astype(np.int32)
     return (tile(xp.min(xp.where(ok, u, np.inf), -1) - pad),
             tile(xp.max(xp.where(ok, u, -np.inf), -1) + pad),
             tile(xp.min(xp.where(ok, v, np.inf), -1) - pad),
             tile(xp.max(xp.where(ok, v, -np.inf), -1) + pad), any_ok)  # each (6, F)
 
 
-def _tile(w, ok, xp):
-    return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (GRID / 2.0)), 0,
-                   GRID - 1).astype(np.int32)
+def _tile(w, ok, xp, grid=GRID):
+    return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (grid / 2.0)), 0,
+                   grid - 1).astype(np.int32)
 
 
 def _major_face(q, xp):
@@ -148,7 +157,7 @@ def _major_face(q, xp):
     return (2 * axis + (major < 0)).astype(np.int32)
 
 
-def point_tiles(q: Array) -> Array:
+def point_tiles(q: Array, grid: int = GRID) -> Array:
     """The tile of each direction q (N, 3) from the light: its cube face and the tile of
     (u, v) on it."""
     face = _major_face(q, jnp)
@@ -157,11 +166,11 @@ def point_tiles(q: Array) -> Array:
     z = frame[:, 2]
     safe = jnp.where(z > 0, z, 1.0)
     ok = jnp.ones(z.shape, bool)
-    tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp)
-    return (face * GRID + tile(frame[:, 1])) * GRID + tile(frame[:, 0])
+    tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp, grid)
+    return (face * grid + tile(frame[:, 1])) * grid + tile(frame[:, 0])
 
 
-def _fast_boxes(dirs, margin, xp):
+def _fast_boxes(dirs, margin, xp, grid=GRID):
     """Triangles whose corners all lie well inside one cube face's frustum (the common
     case): that face, the tile box of the corners' projections (the frustum is a convex cone,
     so the whole triangle projects inside it) and whether the triangle is such a one."""
@@ -174,8 +183,8 @@ def _fast_boxes(dirs, margin, xp):
     fast = xp.all((z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z), -1)
     safe = xp.where(fast[:, None], z, 1.0)
     u, v = x / safe, y / safe
-    box = (_tile(u.min(-1) - pad, fast, xp), _tile(u.max(-1) + pad, fast, xp),
-           _tile(v.min(-1) - pad, fast, xp), _tile(v.max(-1) + pad, fast, xp))
+    box = (_tile(u.min(-1) - pad, fast, xp, grid), _tile(u.max(-1) + pad, fast, xp, grid),
+           _tile(v.min(-1) - pad, fast, xp, grid), _tile(v.max(-1) + pad, fast, xp, grid))
     return face, box, fast
 
 
@@ -214,8 +223,9 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
     pairs = wide = 0
     for light in scene.lights:
         dirs = vertices[faces] - np.asarray(light.position, np.float64)
-        _, box, fast = _fast_boxes(dirs, margin, np)
-        general = face_boxes(dirs[~fast], margin, np)
+        grid = grid_for(faces.shape[0], soft)
+        _, box, fast = _fast_boxes(dirs, margin, np, grid)
+        general = face_boxes(dirs[~fast], margin, np, grid)
         per_face = pair_count(*box, fast, xp=np).astype(np.int64)
         per_face[~fast] += pair_count(*general, xp=np).sum(0)
         big = per_face[per_face > BIG_TILES][:BIG_SLOTS]  # the first in bound order
@@ -261,10 +271,11 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
                                num_faces - 1)
     dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
-    cube, box, fast = _fast_boxes(dirs, margin, jnp)
+    grid = grid_for(num_faces, soft)
+    cube, box, fast = _fast_boxes(dirs, margin, jnp, grid)
     wide_needed = jnp.sum(~fast)
     (wide,) = jnp.nonzero(~fast, size=wide_capacity, fill_value=0)
-    general = face_boxes(dirs[wide], margin)  # (6, wide_capacity) each
+    general = face_boxes(dirs[wide], margin, jnp, grid)  # (6, wide_capacity) each
     in_use = jnp.arange(wide_capacity) < wide_needed
     tx0, tx1, ty0, ty1 = (jnp.concatenate([f, g.reshape(-1)]) for f, g in zip(box, general))
     ok = jnp.concatenate([fast, (general[4] & in_use[None]).reshape(-1)])
@@ -287,25 +298,25 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     count = jnp.where(drop, 0, count)
     ends = jnp.cumsum(count)
     total = ends[-1]
-    num_tiles = 6 * GRID * GRID
+    num_tiles = 6 * grid * grid
     q = jnp.arange(capacity, dtype=jnp.int32)
     # the item of each pair slot: searchsorted(ends, q, "right") as a cumulative histogram
     hist = jnp.zeros(capacity + 1, jnp.int32).at[jnp.minimum(ends, capacity)].add(1)
     item = jnp.minimum(jnp.cumsum(hist[:-1]), ends.shape[0] - 1).astype(jnp.int32)
     local = q - (ends[item] - count[item])
-    tile = ((item_cube[item] * GRID + ty0[item] + local // span[item]) * GRID
+    tile = ((item_cube[item] * grid + ty0[item] + local // span[item]) * grid
             + tx0[item] + local % span[item])
     tile = jnp.where(q < total, tile, num_tiles).astype(jnp.int32)
     # a tile is on one cube face and a triangle is there once: (tile, rank) pairs are unique
     tile, rank = _sort_tile_pairs(tile, item_rank[item], num_tiles, num_faces - 1)
     # pairs per tile from the boxes (a 2-D difference array per cube face: four scatters of
     # the items instead of one of the pairs), and where each tile's run starts
-    diff = jnp.zeros((6, GRID + 1, GRID + 1), jnp.int32)
+    diff = jnp.zeros((6, grid + 1, grid + 1), jnp.int32)
     one = ok.astype(jnp.int32)
     for ty, tx, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1),
                          (ty1 + 1, tx1 + 1, 1)):
         diff = diff.at[item_cube, ty, tx].add(sign * one)
-    needed = jnp.cumsum(jnp.cumsum(diff, 1), 2)[:, :GRID, :GRID].reshape(-1)
+    needed = jnp.cumsum(jnp.cumsum(diff, 1), 2)[:, :grid, :grid].reshape(-1)
     needed = jnp.concatenate([needed, jnp.zeros((1,), jnp.int32)])
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
     return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
@@ -339,7 +350,7 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
     bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
     q = points - light_position
     d = jnp.sqrt(jnp.sum(q * q, -1))
-    tile = point_tiles(q)
+    tile = point_tiles(q, grid_for(tri.shape[0], soft))
     limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
     first = bins.start[tile]
     valid = valid & (d > 2 * bias)
@@ -351,16 +362,18 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
 
 def nearer(bins, first, counts, limit, capacity):
     """Per point, how many of its tile's triangles (a run of `counts` from `first`, bounds
-    ascending) have a distance bound below `limit`: a binary search in the run."""
-    def step(state):
-        lo, hi = state
-        mid = (lo + hi) // 2
-        below = bins.bound[jnp.minimum(first + mid, capacity - 1)] < limit
-        go = lo < hi
-        return jnp.where(go & below, mid + 1, lo), jnp.where(go & ~below, mid, hi)
+    ascending) have a distance bound below `limit`: a branchless binary search in the run,
+    one power of two a step, from the largest below the longest run."""
+    top = jnp.maximum(jnp.max(counts, initial=0), 1).astype(jnp.int32)
 
-    lo, _ = jax.lax.while_loop(lambda s: jnp.any(s[0] < s[1]), step,
-                               (jnp.zeros_like(counts), counts))
+    def step(state):
+        k, lo = state
+        probe = lo + jnp.left_shift(jnp.int32(1), k)
+        below = bins.bound[jnp.minimum(first + probe - 1, capacity - 1)] < limit
+        return k - 1, jnp.where((probe <= counts) & below, probe, lo)
+
+    _, lo = jax.lax.while_loop(lambda s: s[0] >= 0, step,
+                               (31 - jax.lax.clz(top), jnp.zeros_like(counts)))
     return lo
 
 

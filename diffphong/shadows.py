@@ -141,10 +141,13 @@ def _capacities(scene, num_faces: int) -> tuple[int, int, int]:
     return default_capacities(num_faces) + (DEFAULT_SLOTS,)
 
 
-def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."]):
+def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."],
+                 normals: Float[Array, "... 3"] | None = None):
     """Per light, the visibility of `points` (world space, shape (..., 1)), and what the
     shadow binning needed: (pairs, wide, slots). Soft visibility in soft mode
-    (differentiable), hard elsewhere (0 or 1, no gradient)."""
+    (differentiable), hard elsewhere (0 or 1, no gradient). Given the shading `normals`, a
+    point clearly facing away from a light (N.L < -1e-6), whose diffuse and specular terms
+    are 0 whatever its visibility, is not tested: its visibility is 1."""
     shadows = scene.shadows
     shape = points.shape[:-1]
     flat, ok = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
@@ -152,6 +155,11 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
     caps = (pairs_cap, wide_cap)
     out, needs = [], (jnp.int32(0), jnp.int32(0), jnp.int32(0))
     for light in scene.lights:
+        if normals is not None:
+            to_light = jax.lax.stop_gradient(light.position - flat)
+            facing = jnp.sum(jax.lax.stop_gradient(normals).reshape(-1, 3) * to_light, -1)
+            lit = facing >= -1e-6 * jnp.sqrt(jnp.sum(to_light * to_light, -1))
+            ok = jnp.broadcast_to(valid, shape).reshape(-1) & lit
         if scene.raster.mode == "soft":
             vis, need = soft_visibility(flat, ok, light.position, geometry.vertices,
                                         geometry.faces, shadows.bias, shadows.width, caps,
@@ -187,7 +195,7 @@ def first_capacities(scene, caps):
     """`caps` with the shadow capacities of a scene: the pairs and wide triangles counted on
     the host for a concrete scene (with the headroom of the rasterizer's), a guess for a
     traced one."""
-    from .raster import _pow2
+    from .raster import _pow2, _quarter_octave
 
     num_faces = sum(o.mesh.num_faces for o in scene.objects)
     slots = DEFAULT_SLOTS if scene.raster.mode == "soft" else 1
@@ -200,5 +208,5 @@ def first_capacities(scene, caps):
         faces.append(np.asarray(obj.mesh.faces) + offset)
         offset += vertices[-1].shape[0]
     pairs, wide = host_needs(scene, np.concatenate(vertices), np.concatenate(faces))
-    return caps._replace(shadow_pairs=_pow2(int(pairs * 1.25) + 1),
+    return caps._replace(shadow_pairs=_quarter_octave(int(pairs * 1.25) + 1),
                          shadow_wide=_pow2(int(wide * 1.25) + 1), shadow_slots=slots)
