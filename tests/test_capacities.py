@@ -175,3 +175,14 @@ def test_reserved_capacities_double_once_and_grow_with_a_larger_scene(tmp_path):
     grown = render_module.reserve_capacities(top)
     assert grown.per_tile == 2 * _pow2(int(needs[2].per_tile_needed * 1.25) + 1)
     assert grown.pairs == 2 * reserved.pairs
+
+
+@pytest.mark.parametrize("n, expected", [(1, 4), (4, 4), (5, 5), (7, 7), (8, 8), (9, 10),
+                                         (17, 20), (65536, 65536), (65537, 81920),
+                                         (69010, 81920), (100000, 114688), (114689, 131072)])
+def test_shadow_pairs_round_to_quarter_octaves(n, expected):
+    """4, 5, 6 or 7 times a power of two, the smallest at least n (hand-derived: 69,010 lies
+    between 65,536 = 4 * 2^14 and 81,920 = 5 * 2^14)."""
+    from diffphong.raster import _quarter_octave
+
+    assert _quarter_octave(n) == expected

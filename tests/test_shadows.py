@@ -84,21 +84,43 @@ HARD_CASES = {
     "two-objects-nocull-two-lights": lambda: _two_objects(cull_backfaces=False),
     "two-objects-gouraud": lambda: _two_objects(shading="gouraud"),
     "two-objects-flat": lambda: _two_objects(shading="flat", lights=LIGHT),
+    # the light below a floor of 18 triangles each boxed into more tiles than BIG_TILES: 8
+    # are tested by every point (BIG_SLOTS), the other 10 binned; all of them shade
+    "floor-of-18-big-triangles-above-the-light": lambda: _ball(
+        lights=[{"position": [0.5, -1.5, 0.5], "intensity": 6.0}], cull_backfaces=False),
     # the light below the floor: the floor's back shades everything above it
     "light-below-floor": lambda: _ball(lights=[{"position": [0.5, -1.5, 0.5], "intensity": 6.0}],
                                        cull_backfaces=False),
 }
 
 
+def _assert_more_big_triangles_than_slots(scene, meshes):
+    """The case's premise: more of its floor's triangles cover over BIG_TILES tiles than the
+    big list holds (counted with the binning's own boxes, in float64)."""
+    from diffphong import shadow_binning as sb
+
+    floor = meshes["floor.obj"]
+    vertices, faces = np.asarray(floor[0], float), np.asarray(floor[1])
+    dirs = vertices[faces] - np.asarray(scene["lights"][0]["position"], float)
+    grid = sb.grid_for(faces.shape[0], False)
+    _, box, fast = sb._fast_boxes(dirs, 0.0, np, grid)
+    per_face = sb.pair_count(*box, fast, xp=np)
+    per_face[~fast] += sb.pair_count(*sb.face_boxes(dirs[~fast], 0.0, np, grid), xp=np).sum(0)
+    assert np.sum(per_face > sb.BIG_TILES) > sb.BIG_SLOTS
+
+
 #: the default run's cases (each scene structure compiles its own shadow pass, ~10 s); the
 #: rest runs in the slow step
-FAST_CASES = ("ball-phong",)
+FAST_CASES = ("ball-phong", "floor-of-18-big-triangles-above-the-light")
 
 
 @pytest.mark.parametrize("case", [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
                                   for c in HARD_CASES])
 def test_hard_shadows_match_reference(tmp_path, case):
     scene, meshes = HARD_CASES[case]()
+    if case == "floor-of-18-big-triangles-above-the-light":
+        meshes["floor.obj"] = _floor(cells=3)
+        _assert_more_big_triangles_than_slots(scene, meshes)
     path = write_scene(tmp_path, scene, meshes)
     image = np.asarray(diffphong.render(diffphong.load_scene(path)))
     reference = render_hard(scene, tmp_path)
