@@ -228,7 +228,14 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
         general = face_boxes(dirs[~fast], margin, np, grid)
         per_face = pair_count(*box, fast, xp=np).astype(np.int64)
         per_face[~fast] += pair_count(*general, xp=np).sum(0)
-        big = per_face[per_face > BIG_TILES][:BIG_SLOTS]  # the first in bound order
+        # the big list takes the first BIG_SLOTS in the device's order: those inside one cube
+        # face, then the others, each nearest first
+        bound = distance_bounds(dirs, soft, np)
+        level = np.floor(bound / max(bound.max(initial=0.0), 1e-30) * BOUND_LEVELS)
+        near_first = np.argsort(level, kind="stable")
+        ranked = np.concatenate([per_face[near_first][fast[near_first]],
+                                 per_face[near_first][~fast[near_first]]])
+        big = ranked[ranked > BIG_TILES][:BIG_SLOTS]
         total = int(per_face.sum()) - int(big.sum())
         pairs, wide = max(pairs, total), max(wide, int(np.sum(~fast)))
     return pairs, wide

@@ -426,3 +426,24 @@ def test_fit_with_cached_visibility(tmp_path):
     error = np.abs(np.asarray(blind.scene.objects[1].material.diffuse)
                    - np.asarray(truth.objects[1].material.diffuse)).max()
     assert error > 0.01, error
+
+
+@pytest.mark.parametrize("cells, light", [(3, [0.5, -1.5, 0.5]), (2, [1.2, 2.2, 1.0]),
+                                          (8, [0.0, 0.3, 0.0])])
+def test_host_count_of_shadow_pairs_equals_the_device_count(cells, light):
+    """The host's count (NumPy, float64), which sizes a first render's capacities, takes the
+    same triangles into the big list as the device and so counts the same pairs: floors of
+    18 big triangles (10 binned), of 8 (all in the big list: no pair), and of 128 with the
+    light just above (some big, some not)."""
+    from diffphong import shadow_binning as sb
+
+    class Scene:  # what host_needs reads
+        raster = type("R", (), {"mode": "hard"})
+        shadows = type("S", (), {"width": 1e-4})
+        lights = [type("L", (), {"position": light})]
+
+    vertices, faces = (np.asarray(a) for a in _floor(cells=cells))
+    pairs, wide = sb.host_needs(Scene, vertices.astype(float), faces)
+    dirs = jnp.asarray(vertices[faces] - np.asarray(light), jnp.float32)
+    bins = sb.bin_faces(dirs, jnp.zeros(()), 1 << 17, 256, False)
+    assert (pairs, wide) == (int(bins.needed), int(bins.wide_needed))
