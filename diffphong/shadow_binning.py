@@ -94,10 +94,22 @@ def _corner_ray_hits(x, y, z, k, xp):
     return xp.stack(hits, -1)
 
 
-def face_boxes(dirs, margin, xp=jnp):
+def soft_pad(u0, u1, v0, v1, margin, k, xp):
+    """The padding (face units) of a box [u0, u1] x [v0, v1] of directions within which lie
+    the directions at an angle below `margin` from it (soft visibility): a face coordinate
+    moves by at most 1 + u^2 + v^2 per radian, and no farther than 4 * margin (which holds
+    where that rate stays below 4, as on the frustum widened by 4 * margin), so the rate is
+    taken at the box's largest |u|, |v| plus 4 * margin (at most k, the frustum's)."""
+    reach = lambda lo, hi: xp.minimum(xp.maximum(xp.abs(lo), xp.abs(hi)) + 4.0 * margin, k)
+    rate = 1.0 + reach(u0, u1) ** 2 + reach(v0, v1) ** 2
+    return SLACK + margin * xp.minimum(rate * (1.0 + 1e-3), 4.0)
+
+
+def face_boxes(dirs, margin, xp=jnp, soft=False):
     """Per cube face (6) and triangle (F): the tile box [tx0, tx1] x [ty0, ty1] of the
     triangle's directions (corners `dirs` (F, 3, 3), light at the origin) widened by `margin`
-    (radians), and whether it is on that face at all. NumPy (host counts) or JAX."""
+    (radians; by `soft_pad` where `soft`), and whether it is on that face at all. NumPy (host
+    counts) or JAX."""
     k = 1.0 + SLACK + 4.0 * margin
     pad = SLACK + 4.0 * margin
     x, y, z = (xp.stack([sign[i] * dirs[:, :, axes[i]] for axes, sign in
@@ -127,10 +139,12 @@ def face_boxes(dirs, margin, xp=jnp):
     any_ok = xp.any(ok, -1)
     tile = lambda w: xp.clip(xp.floor((xp.where(any_ok, w, 0.0) + 1.0) * (GRID / 2.0)),
                              0, GRID - 1).astype(np.int32)
-    return (tile(xp.min(xp.where(ok, u, np.inf), -1) - pad),
-            tile(xp.max(xp.where(ok, u, -np.inf), -1) + pad),
-            tile(xp.min(xp.where(ok, v, np.inf), -1) - pad),
-            tile(xp.max(xp.where(ok, v, -np.inf), -1) + pad), any_ok)  # each (6, F)
+    u0, u1 = xp.min(xp.where(ok, u, np.inf), -1), xp.max(xp.where(ok, u, -np.inf), -1)
+    v0, v1 = xp.min(xp.where(ok, v, np.inf), -1), xp.max(xp.where(ok, v, -np.inf), -1)
+    if soft:
+        pad = soft_pad(*(xp.where(any_ok, w, 0.0) for w in (u0, u1, v0, v1)), margin, k, xp)
+    return (tile(u0 - pad), tile(u1 + pad), tile(v0 - pad), tile(v1 + pad),
+            any_ok)  # each (6, F)
 
 
 def _tile(w, ok, xp):
@@ -161,10 +175,11 @@ def point_tiles(q: Array) -> Array:
     return (face * GRID + tile(frame[:, 1])) * GRID + tile(frame[:, 0])
 
 
-def _fast_boxes(dirs, margin, xp):
+def _fast_boxes(dirs, margin, xp, soft=False):
     """Triangles whose corners all lie well inside one cube face's frustum (the common
     case): that face, the tile box of the corners' projections (the frustum is a convex cone,
-    so the whole triangle projects inside it) and whether the triangle is such a one."""
+    so the whole triangle projects inside it; widened as `face_boxes` does) and whether the
+    triangle is such a one."""
     shrink = 1.0 - SLACK - 4.0 * margin
     pad = SLACK + 4.0 * margin
     face = _major_face(dirs[:, 0], xp)  # (F,)
@@ -174,6 +189,9 @@ def _fast_boxes(dirs, margin, xp):
     fast = xp.all((z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z), -1)
     safe = xp.where(fast[:, None], z, 1.0)
     u, v = x / safe, y / safe
+    if soft:
+        pad = soft_pad(u.min(-1), u.max(-1), v.min(-1), v.max(-1), margin,
+                       1.0 + SLACK + 4.0 * margin, xp)
     box = (_tile(u.min(-1) - pad, fast, xp), _tile(u.max(-1) + pad, fast, xp),
            _tile(v.min(-1) - pad, fast, xp), _tile(v.max(-1) + pad, fast, xp))
     return face, box, fast
@@ -214,8 +232,8 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
     pairs = wide = 0
     for light in scene.lights:
         dirs = vertices[faces] - np.asarray(light.position, np.float64)
-        _, box, fast = _fast_boxes(dirs, margin, np)
-        general = face_boxes(dirs[~fast], margin, np)
+        _, box, fast = _fast_boxes(dirs, margin, np, soft)
+        general = face_boxes(dirs[~fast], margin, np, soft)
         per_face = pair_count(*box, fast, xp=np).astype(np.int64)
         per_face[~fast] += pair_count(*general, xp=np).sum(0)
         big = per_face[per_face > BIG_TILES][:BIG_SLOTS]  # the first in bound order
@@ -261,10 +279,10 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
                                num_faces - 1)
     dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
-    cube, box, fast = _fast_boxes(dirs, margin, jnp)
+    cube, box, fast = _fast_boxes(dirs, margin, jnp, soft)
     wide_needed = jnp.sum(~fast)
     (wide,) = jnp.nonzero(~fast, size=wide_capacity, fill_value=0)
-    general = face_boxes(dirs[wide], margin)  # (6, wide_capacity) each
+    general = face_boxes(dirs[wide], margin, soft=soft)  # (6, wide_capacity) each
     in_use = jnp.arange(wide_capacity) < wide_needed
     tx0, tx1, ty0, ty1 = (jnp.concatenate([f, g.reshape(-1)]) for f, g in zip(box, general))
     ok = jnp.concatenate([fast, (general[4] & in_use[None]).reshape(-1)])
