@@ -21,6 +21,10 @@ import jax.numpy as jnp
 from .shadow_binning import (CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, by_work, candidates,
                              points_setup, soft_margin)
 
+#: points and kept slots per step of the differentiable pass (`kept_visibility`)
+ROWS = 1024
+GROUP = 8
+
 
 def coverage_terms(q, tri, light):
     """For directions q (3 arrays) from the light and triangles (9 arrays of corners): the
@@ -56,10 +60,6 @@ def coverage_terms(q, tri, light):
         chord2 = jnp.where(within & (_dot(n, n) > 0), to_arc, ends)
         best = chord2 if best is None else jnp.minimum(best, chord2)
     return jnp.where(inside, best, -best), lam, counts
-
-
-def _sigmoid(x):
-    return jax.nn.sigmoid(x)
 
 
 def sharpening(lam, inside):
@@ -129,14 +129,54 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     _, (kept, used) = jax.lax.while_loop(  # every chunk where big triangles are in use
         lambda s: (s[0] <= last) & ((chunk_max[jnp.minimum(s[0], last)] > 0) | (big_used > 0)),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), (kept, used)))
-    # the kept triangles' coverage, differentiably (in the receiver, the occluder, the light)
-    occ = tri[jnp.maximum(kept, 0)]  # (N, S, 3, 3)
-    q = [points[:, None, i] - light_position[i] for i in range(3)]
+    vis = kept_visibility(points, light_position, tri, width, s_bias, d, kept, used)
+    return vis, (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
+
+
+def _group_product(points, light, occ, width, bias, d, kept):
+    """`prod (1 - D)` over a group of kept slots (C, G) of C points (C, 3), their triangles'
+    corners occ (C, G, 3, 3) and distances d (C,) from the light; a dropped slot (-1, or
+    outside the window) counts 1 and is not differentiated (double where)."""
+    q = [points[:, None, i] - light[i] for i in range(3)]
     signed, lam, ok = coverage_terms(q, [occ[..., i // 3, i % 3] for i in range(9)],
-                                     [light_position[i] for i in range(3)])
+                                     [light[i] for i in range(3)])
     dd = jnp.maximum(d, 1e-30)[:, None]
-    take = (kept >= 0) & ok & (sg(lam) > s_bias / dd) & (sg(lam) < 1.0 - s_bias / dd)
-    # double where: a dropped slot's coverage is neither used nor differentiated
+    sg = jax.lax.stop_gradient
+    take = (kept >= 0) & ok & (sg(lam) > bias / dd) & (sg(lam) < 1.0 - bias / dd)
     x = jnp.where(take, signed * sharpening(lam, take), 0.0) / width
     cover = jnp.where(take, jax.nn.sigmoid(x), 0.0)
-    return jnp.prod(1.0 - cover, -1), (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
+    return jnp.prod(1.0 - cover, -1)
+
+
+def kept_visibility(points, light, tri, width, bias, d, kept, used):
+    """`prod_j (1 - D_j)` over each point's kept triangles (kept (N, S), -1 for none; `used`
+    (N,) of them), differentiable in the points, the light, the triangles' corners tri
+    (F, 3, 3) and the width. The points with any are taken busiest first, ROWS at a time and
+    GROUP slots at a time, by a scan over every (rows, group) step that computes only those
+    holding a kept triangle (a `cond`); each step is rematerialized in the backward pass,
+    so the scan keeps no per-step intermediates."""
+    n, slots = kept.shape
+    group = min(GROUP, slots)
+    groups = -(-slots // group)
+    kept = jnp.pad(kept, ((0, 0), (0, groups * group - slots)), constant_values=-1)
+    order, work, _ = by_work(used)  # padded to whole CHUNKs, which ROWS divides
+    ids, work = order.reshape(-1, ROWS), work.reshape(-1, ROWS)
+    top = work[:, 0]
+
+    @jax.checkpoint
+    def step(_, cg):
+        c, g = cg // groups, cg % groups
+
+        def active(_):
+            rows = ids[c]
+            k = jax.lax.dynamic_slice_in_dim(kept[rows], g * group, group, axis=1)
+            return _group_product(points[rows], light, tri[jnp.maximum(k, 0)], width, bias,
+                                  d[rows], k)
+
+        return None, jax.lax.cond(g * group < top[c], active,
+                                  lambda _: jnp.ones(ROWS, points.dtype), None)
+
+    _, prods = jax.lax.scan(step, None, jnp.arange(ids.shape[0] * groups))
+    per_row = jnp.prod(prods.reshape(ids.shape[0], groups, ROWS), 1).reshape(-1)
+    target = jnp.where(work.reshape(-1) > 0, ids.reshape(-1), n)
+    return jnp.ones(n, points.dtype).at[target].set(per_row, mode="drop")
