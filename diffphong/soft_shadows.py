@@ -87,6 +87,7 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     none = jnp.int32(-1)
     light = [s_light[i] for i in range(3)]
     big_used = jnp.sum(bins.big_used)
+    lanes = jnp.arange(CHUNK)
 
     def one_chunk(c, state):
         kept, used = state
@@ -100,7 +101,7 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
             signed, lam, ok = coverage_terms(q, [table[face, i] for i in range(9)], light)
             inside = live & ok & (lam > lam_lo) & (lam < lam_hi)
             take = inside & (signed * sharpening(lam, inside) > threshold)
-            buf = tuple(jnp.where(take & (n == s), face, b) for s, b in enumerate(buf))
+            buf = buf.at[lanes, jnp.where(take, n, slots)].set(face, mode="drop")
             return buf, n + take
 
         def one(carry):
@@ -115,12 +116,11 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
             buf, n = keep(face, ok_point & (bins.big_bound[b] < near), buf, n)
             return b + 1, buf, n
 
-        init = (jnp.int32(0), tuple(jnp.full(CHUNK, none) for _ in range(slots)),
-                jnp.zeros(CHUNK, jnp.int32))
+        init = (jnp.int32(0), jnp.full((CHUNK, slots), none), jnp.zeros(CHUNK, jnp.int32))
         _, buf, n = jax.lax.while_loop(lambda s: s[0] < big_used, one_big, init)
         _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c]) & s[3], one,
                                           (jnp.int32(0), buf, n, jnp.bool_(True)))
-        kept = kept.at[ids].set(jnp.stack(buf, -1))
+        kept = kept.at[ids].set(buf)
         return kept, used.at[ids].max(n)
 
     kept = jnp.full((points.shape[0], slots), none)
