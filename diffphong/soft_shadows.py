@@ -76,12 +76,23 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
-    s_points, s_light, s_tri, s_bias, s_width = (sg(a) for a in (points, light_position, tri,
-                                                                 bias, width))
+    kept, used, d, bins = search(*(sg(a) for a in (points, light_position, tri, bias, width)),
+                                 valid, caps, slots)
+    vis = kept_visibility(points, light_position, tri, width, sg(bias), d, kept, used)
+    return vis, (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
+
+
+def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
+    """Per point its first `slots` triangles of coverage above 1e-4 (kept (N, slots), -1 for
+    none), how many it has (N,) (more than `slots` is an overflow), its distance from the
+    light (N,) and the bins. Not differentiated: every input is a constant here."""
     capacity = caps[0]
+    num_points = s_points.shape[0]
     bins, q_all, d, first, limit, valid, counts = points_setup(
         s_points, valid, s_light, s_tri, s_bias, soft_margin(s_width), caps, True)
-    order, work, chunk_max = by_work(counts)
+    # valid points first (those with no binned triangle still test the big ones): work is
+    # one more than a valid point's count, and chunks with no valid point are skipped
+    order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0))
     table = s_tri.reshape(-1, 9)
     threshold = -s_width * COVERAGE_LOGIT
     none = jnp.int32(-1)
@@ -92,8 +103,9 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     def one_chunk(c, state):
         kept, used = state
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
-        cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
-        base, near, ok_point = first[ids], limit[ids], valid[ids]
+        cnt = jnp.maximum(jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,)) - 1, 0)
+        pad = c * CHUNK + lanes >= num_points  # whole chunks: the last may hold copies of 0
+        base, near, ok_point = first[ids], limit[ids], valid[ids] & ~pad
         q = [q_all[ids, i] for i in range(3)]
         lam_lo, lam_hi = s_bias / d[ids], 1.0 - s_bias / d[ids]
 
@@ -118,19 +130,18 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
 
         init = (jnp.int32(0), jnp.full((CHUNK, slots), none), jnp.zeros(CHUNK, jnp.int32))
         _, buf, n = jax.lax.while_loop(lambda s: s[0] < big_used, one_big, init)
-        _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c]) & s[3], one,
+        _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c] - 1) & s[3], one,
                                           (jnp.int32(0), buf, n, jnp.bool_(True)))
-        kept = kept.at[ids].set(buf)
-        return kept, used.at[ids].max(n)
+        ids = jnp.where(pad, num_points, ids)
+        return kept.at[ids].set(buf, mode="drop"), used.at[ids].max(n, mode="drop")
 
-    kept = jnp.full((points.shape[0], slots), none)
-    used = jnp.zeros(points.shape[0], jnp.int32)
+    kept = jnp.full((num_points, slots), none)
+    used = jnp.zeros(num_points, jnp.int32)
     last = chunk_max.shape[0] - 1
-    _, (kept, used) = jax.lax.while_loop(  # every chunk where big triangles are in use
-        lambda s: (s[0] <= last) & ((chunk_max[jnp.minimum(s[0], last)] > 0) | (big_used > 0)),
+    _, (kept, used) = jax.lax.while_loop(  # every chunk holding a valid point
+        lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), (kept, used)))
-    vis = kept_visibility(points, light_position, tri, width, s_bias, d, kept, used)
-    return vis, (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
+    return kept, used, d, bins
 
 
 def _group_product(points, light, occ, width, bias, d, kept):
@@ -151,32 +162,34 @@ def _group_product(points, light, occ, width, bias, d, kept):
 def kept_visibility(points, light, tri, width, bias, d, kept, used):
     """`prod_j (1 - D_j)` over each point's kept triangles (kept (N, S), -1 for none; `used`
     (N,) of them), differentiable in the points, the light, the triangles' corners tri
-    (F, 3, 3) and the width. The points with any are taken busiest first, ROWS at a time and
-    GROUP slots at a time, by a scan over every (rows, group) step that computes only those
-    holding a kept triangle (a `cond`); each step is rematerialized in the backward pass,
-    so the scan keeps no per-step intermediates."""
+    (F, 3, 3) and the width. The points are taken busiest first, ROWS at a time and GROUP
+    slots at a time: a scan over every (rows, group) step, each given its points, distances
+    and slots, that computes only the steps holding a kept triangle (a `cond`). Both the
+    step and its computation are rematerialized in the backward pass, so that the scan keeps
+    no intermediates of its steps and a step without work costs next to nothing."""
     n, slots = kept.shape
     group = min(GROUP, slots)
     groups = -(-slots // group)
     kept = jnp.pad(kept, ((0, 0), (0, groups * group - slots)), constant_values=-1)
     order, work, _ = by_work(used)  # padded to whole CHUNKs, which ROWS divides
-    ids, work = order.reshape(-1, ROWS), work.reshape(-1, ROWS)
-    top = work[:, 0]
+    chunks = order.shape[0] // ROWS
+    ids, work = order.reshape(chunks, ROWS), work.reshape(chunks, ROWS)
+    slots_of = kept[ids].reshape(chunks, ROWS, groups, group).transpose(0, 2, 1, 3)
+    busy = jnp.arange(groups)[None] * group < work[:, :1]  # (chunks, groups)
+    steps = (jnp.repeat(points[ids], groups, 0), jnp.repeat(d[ids], groups, 0),
+             slots_of.reshape(chunks * groups, ROWS, group), busy.reshape(-1))
 
     @jax.checkpoint
-    def step(_, cg):
-        c, g = cg // groups, cg % groups
+    def step(_, x):
+        p, dist, k, run = x
 
+        @jax.checkpoint
         def active(_):
-            rows = ids[c]
-            k = jax.lax.dynamic_slice_in_dim(kept[rows], g * group, group, axis=1)
-            return _group_product(points[rows], light, tri[jnp.maximum(k, 0)], width, bias,
-                                  d[rows], k)
+            return _group_product(p, light, tri[jnp.maximum(k, 0)], width, bias, dist, k)
 
-        return None, jax.lax.cond(g * group < top[c], active,
-                                  lambda _: jnp.ones(ROWS, points.dtype), None)
+        return None, jax.lax.cond(run, active, lambda _: jnp.ones(ROWS, points.dtype), None)
 
-    _, prods = jax.lax.scan(step, None, jnp.arange(ids.shape[0] * groups))
-    per_row = jnp.prod(prods.reshape(ids.shape[0], groups, ROWS), 1).reshape(-1)
+    _, prods = jax.lax.scan(step, None, steps)
+    per_row = jnp.prod(prods.reshape(chunks, groups, ROWS), 1).reshape(-1)
     target = jnp.where(work.reshape(-1) > 0, ids.reshape(-1), n)
     return jnp.ones(n, points.dtype).at[target].set(per_row, mode="drop")
