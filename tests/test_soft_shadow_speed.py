@@ -1,0 +1,177 @@
+"""Soft shadow visibility (diffphong/soft_shadows.py) against the formula of
+docs/SCENE_FORMAT.md ("Shadows") written out here independently: every point against every
+triangle, float64, no binning. Values and gradients (points, light, vertices, width; reverse
+and forward mode) on a small scene: a receiver floor, two occluder quads and a tetrahedron
+under a point light, with points deep in an umbra (D = 1 exactly), in penumbrae, on the
+occluders themselves (their own faces fall outside the window), lit, and invalid."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffphong.shadows import soft_visibility
+
+LIGHT = np.array([0.1, 3.0, 0.2])
+BIAS = 1e-4
+WIDTH = 1e-4
+CAPS = (1 << 14, 64)
+
+
+def _scene():
+    """Vertices and faces: a floor (y = 0, 2 triangles), a quad at y = 1 and a smaller one at
+    y = 2.2 (near the light), a tetrahedron at y ~ 1.5 and a large triangle at y = 2.5."""
+    floor = [[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3]]
+    quad = [[-0.5, 1, -0.4], [0.4, 1.02, -0.5], [0.5, 1, 0.45], [-0.45, 0.98, 0.5]]
+    near = [[0.6, 2.2, 0.5], [0.9, 2.21, 0.5], [0.9, 2.2, 0.8], [0.6, 2.19, 0.8]]
+    tet = [[-1.2, 1.4, 0.8], [-0.8, 1.4, 0.8], [-1.0, 1.4, 1.2], [-1.0, 1.7, 0.93]]
+    big = [[0.4, 2.5, -0.2], [1.7, 2.5, -0.2], [0.4, 2.5, -1.5]]
+    vertices = np.array(floor + quad + near + tet + big, np.float64)
+    faces = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [8, 9, 10], [8, 10, 11],
+                      [12, 13, 14], [12, 13, 15], [13, 14, 15], [14, 12, 15], [16, 17, 18]],
+                     np.int32)
+    return vertices, faces
+
+
+def _points(vertices):
+    """Floor points on a grid (umbrae, penumbrae, lit), points on the quad and tetrahedron,
+    the floor point in the large triangle's umbra (D = 1), and an invalid one."""
+    xs = np.linspace(-2.4, 2.4, 23)
+    grid = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    floor = np.stack([grid[:, 0], np.zeros(len(grid)), grid[:, 1]], -1)
+    quad = vertices[4:8]
+    on_quad = 0.3 * quad[[0, 1, 2]].mean(0) + 0.7 * quad[[0, 2, 3]].mean(0)
+    tet = vertices[12:16]
+    on_tet = (tet[0] + tet[1] + tet[3]) / 3
+    # below the large triangle's centroid as seen from the light: deep in its umbra
+    centre = vertices[16:19].mean(0)
+    umbra = LIGHT + (centre - LIGHT) * (LIGHT[1] / (LIGHT[1] - centre[1]))
+    points = np.concatenate([floor, [on_quad, on_tet, umbra, [0.3, 0.0, 0.1]]])
+    valid = np.ones(len(points), bool)
+    valid[-1] = False
+    return points, valid
+
+
+def _reference(points, valid, light, vertices, faces, bias, width):
+    """The documented visibility and, per point, the number of triangles taking part."""
+    tri = vertices[faces] - light  # (F, 3, 3) corners from the light
+    q = points - light  # (N, 3)
+    dist = jnp.sqrt(jnp.sum(q * q, -1))
+    qh = (q / dist[:, None])[:, None, :]  # (N, 1, 3)
+    unit = tri / jnp.linalg.norm(tri, axis=-1, keepdims=True)
+    det = jnp.einsum("fi,fi->f", tri[:, 0], jnp.cross(tri[:, 1], tri[:, 2]))
+    normal = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nq = jnp.einsum("fi,ni->nf", normal, q)
+    counts = (jnp.sum(normal * normal, -1) > 0) & (det != 0) & (nq != 0)
+    lam = det / jnp.where(counts, nq, 1.0)  # the plane at light + lam (P - light)
+    inside = jnp.ones(counts.shape, bool)
+    chord2 = jnp.full(counts.shape, jnp.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        u, v = unit[None, :, a], unit[None, :, b]
+        n = jnp.cross(u, v)
+        inside &= jnp.sign(det) * jnp.sum(qh * n, -1) >= 0
+        nh = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+        s = jnp.sum(qh * nh, -1)
+        foot = qh - s[..., None] * nh  # q projected onto the arc's great circle
+        on_arc = (jnp.sum(jnp.cross(u, foot) * n, -1) >= 0) & \
+            (jnp.sum(jnp.cross(foot, v) * n, -1) >= 0)
+        to_circle = 2 * s * s / (1 + jnp.sqrt(jnp.maximum(1 - s * s, 0)))  # 2 (1 - cos)
+        ends = jnp.minimum(jnp.sum((qh - u) ** 2, -1), jnp.sum((qh - v) ** 2, -1))
+        chord2 = jnp.minimum(chord2, jnp.where(on_arc, to_circle, ends))
+    lo, hi = bias / dist[:, None], 1 - bias / dist[:, None]
+    window = counts & (jax.lax.stop_gradient(lam) > lo) & (jax.lax.stop_gradient(lam) < hi)
+    ratio = jnp.maximum(jnp.where(window, lam, 0.5) / (1 - jnp.where(window, lam, 0.5)), 1.0)
+    x = jnp.where(window, jnp.where(inside, 1.0, -1.0) * ratio ** 2 * chord2, 0.0) / width
+    # (clipped: beyond +-60 the coverage is 0 or 1 to float64, and exp stays finite)
+    cover = jnp.where(window, 1 / (1 + jnp.exp(-jnp.clip(x, -60, 60))), 0.0)
+    take = window & (jax.lax.stop_gradient(cover) > 1e-4) & valid[:, None]
+    factor = jnp.where(take, 1 - cover, 1.0)
+    return jnp.prod(factor, -1), jnp.sum(take, -1)
+
+
+def _inputs(dtype):
+    vertices, faces = _scene()
+    points, valid = _points(vertices)
+    cast = lambda a: jnp.asarray(a, dtype)
+    return (cast(points), jnp.asarray(valid), cast(LIGHT), cast(vertices), jnp.asarray(faces),
+            cast(BIAS), cast(WIDTH))
+
+
+def _ours(points, valid, light, vertices, faces, bias, width, slots=16):
+    return soft_visibility(points, valid, light, vertices, faces, bias, width, CAPS, slots)
+
+
+def _loss(fn, weights):
+    def loss(points, light, vertices, width, valid, faces, bias):
+        return jnp.sum(weights * fn(points, valid, light, vertices, faces, bias, width)[0])
+    return loss
+
+
+def test_scene_covers_the_cases(x64):
+    """The scene has what the comparisons need: an umbra with D = 1 exactly, penumbrae
+    (0 < visibility < 1), lit points, points with several occluders and with none."""
+    points, valid, light, vertices, faces, bias, width = _inputs(jnp.float64)
+    vis, count = _reference(points, valid, light, vertices, faces, bias, width)
+    vis, count = np.asarray(vis), np.asarray(count)
+    assert vis[-2] == 0.0  # the deep umbra: D = 1 exactly
+    assert np.sum((vis > 1e-3) & (vis < 0.999)) >= 20
+    assert np.sum(vis == 1.0) >= 100 and count.max() >= 2 and count[-1] == 0
+
+
+def test_values_and_slots_match_brute_force(x64):
+    args = _inputs(jnp.float64)
+    ref, count = _reference(*args)
+    vis, needs = jax.jit(_ours)(*args)
+    np.testing.assert_allclose(np.asarray(vis), np.asarray(ref), rtol=0, atol=1e-12)
+    assert int(needs[2]) == int(count.max())
+
+
+def test_overflowing_slots_are_reported(x64):
+    args = _inputs(jnp.float64)
+    _, count = _reference(*args)
+    _, needs = jax.jit(lambda *a: _ours(*a, slots=1))(*args)
+    assert int(needs[2]) == int(count.max()) > 1
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gradients_match_brute_force(x64, seed):
+    """Reverse mode w.r.t. the points, the light, the vertices and the width, for a random
+    weighting of the points (the umbra's point weighs in too)."""
+    points, valid, light, vertices, faces, bias, width = _inputs(jnp.float64)
+    weights = jnp.asarray(np.random.default_rng(seed).uniform(0.5, 1.5, points.shape[0]))
+    grads = [jax.jit(jax.grad(_loss(fn, weights), argnums=(0, 1, 2, 3)))(
+        points, light, vertices, width, valid, faces, bias) for fn in (_ours, _reference)]
+    for name, ours, ref in zip(("points", "light", "vertices", "width"), *grads):
+        ours, ref = np.asarray(ours), np.asarray(ref)
+        assert np.all(np.isfinite(ours)), name
+        scale = np.abs(ref).max()
+        assert scale > 0, name
+        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-10 * scale, err_msg=name)
+
+
+def test_forward_mode_matches_reverse(x64):
+    """jax.jvp (the fits' jacfwd, gradcheck's forward mode) agrees with jax.grad."""
+    points, valid, light, vertices, faces, bias, width = _inputs(jnp.float64)
+    loss = _loss(_ours, jnp.ones(points.shape[0]))
+    primals = (points, light, vertices, width)
+    rng = np.random.default_rng(2)
+    tangents = tuple(jnp.asarray(rng.normal(size=np.shape(a))) for a in primals)
+    rest = (valid, faces, bias)
+    _, forward = jax.jit(lambda p, t: jax.jvp(lambda *x: loss(*x, *rest), p, t))(primals,
+                                                                                  tangents)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*primals, *rest)
+    reverse = sum(jnp.sum(g * t) for g, t in zip(grads, tangents))
+    np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-10)
+
+
+def test_float32_values_match_brute_force(x64):
+    """float32 against the float64 formula (float32 rounding of the steep coverage only)."""
+    ref, _ = _reference(*_inputs(jnp.float64))
+    vis, _ = jax.jit(_ours)(*_inputs(jnp.float32))
+    assert vis.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(vis), np.asarray(ref), rtol=0, atol=2e-3)
+    grads = jax.grad(_loss(_ours, jnp.ones(ref.shape[0])), argnums=(0, 1, 2, 3))(
+        *(lambda p, v, l, vv, f, b, w: (p, l, vv, w, v, f, b))(*_inputs(jnp.float32)))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
