@@ -1,7 +1,7 @@
 """What shadows cost (issue 19's targets): the 256x256 frame of the 20,480-face sphere on a
 ground plane (two triangles) under one light, hard with and without shadows (target: at most
 1.5x), and soft forward+backward with and without them (target: at most 2x; measured at
-64x64 and 1,280 faces, see `run`). Measured side by side (`time_interleaved`), compilation
+64x64 and 1,280 faces, and in the full run at the hard row's size, see `run`). Measured side by side (`time_interleaved`), compilation
 excluded."""
 
 from __future__ import annotations
@@ -39,15 +39,16 @@ def run(quick: bool) -> list[Table]:
 
     import diffphong
 
-    # soft at 64x64 and 1,280 faces in both runs: at the hard row's size one soft
-    # forward+backward with shadows takes minutes (each growth of its slots recompiles)
-    sizes = {"hard": (3, 64) if quick else (5, 256), "soft": (3, 64)}
-    repeats = 3 if quick else 7
+    # soft at 64x64 and 1,280 faces, and (full run only, two rounds) at the issue's size,
+    # where one soft forward+backward with shadows takes about a minute
+    rows = [("hard", 1.5, (3, 64) if quick else (5, 256), 3 if quick else 7),
+            ("soft", 2.0, (3, 64), 3 if quick else 7)]
+    if not quick:
+        rows.append(("soft", 2.0, (5, 256), 2))
     table = Table("shadows", "Shadows: the frame with and without them",
                   ["mode", "measured", "faces", "size", "without (ms)", "with (ms)", "ratio",
                    "target"])
-    for mode, target in (("hard", 1.5), ("soft", 2.0)):
-        subdivisions, side = sizes[mode]
+    for mode, target, (subdivisions, side), repeats in rows:
         plain, shadowed = shadow_scenes(subdivisions, side, mode)
         for scene in (plain, shadowed):  # sizes the capacities for the traced gradient
             jax.block_until_ready(diffphong.render(scene))
