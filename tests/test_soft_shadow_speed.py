@@ -135,7 +135,7 @@ def test_overflowing_slots_are_reported(x64):
     assert int(needs[2]) == int(count.max()) > 1
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_gradients_match_brute_force(x64, seed):
     """Reverse mode w.r.t. the points, the light, the vertices and the width, for a random
     weighting of the points (the umbra's point weighs in too)."""
@@ -151,6 +151,7 @@ def test_gradients_match_brute_force(x64, seed):
         np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-10 * scale, err_msg=name)
 
 
+@pytest.mark.slow  # ~16 s cold
 def test_forward_mode_matches_reverse(x64):
     """jax.jvp (the fits' jacfwd, gradcheck's forward mode) agrees with jax.grad."""
     points, valid, light, vertices, faces, bias, width = _inputs(jnp.float64)
@@ -166,6 +167,7 @@ def test_forward_mode_matches_reverse(x64):
     np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-10)
 
 
+@pytest.mark.slow  # ~30 s cold
 def test_float32_values_match_brute_force(x64):
     """float32 against the float64 formula (float32 rounding of the steep coverage only)."""
     ref, _ = _reference(*_inputs(jnp.float64))
