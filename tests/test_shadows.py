@@ -428,10 +428,9 @@ def test_fit_with_cached_visibility(tmp_path):
     assert error > 0.01, error
 
 
-@pytest.mark.parametrize("cells, light", [
-    (3, [0.5, -1.5, 0.5]),
-    pytest.param(2, [1.2, 2.2, 1.0], marks=pytest.mark.slow),  # each shape compiles, ~8 s
-    pytest.param(8, [0.0, 0.3, 0.0], marks=pytest.mark.slow)])
+@pytest.mark.slow  # each floor compiles its binning, 8-15 s
+@pytest.mark.parametrize("cells, light", [(3, [0.5, -1.5, 0.5]), (2, [1.2, 2.2, 1.0]),
+                                          (8, [0.0, 0.3, 0.0])])
 def test_host_count_of_shadow_pairs_equals_the_device_count(cells, light):
     """The host's count (NumPy, float64), which sizes a first render's capacities, takes the
     same triangles into the big list as the device and so counts the same pairs: floors of

@@ -135,7 +135,8 @@ def test_overflowing_slots_are_reported(x64):
     assert int(needs[2]) == int(count.max()) > 1
 
 
-@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
+@pytest.mark.slow  # ~20 s cold each
+@pytest.mark.parametrize("seed", [0, 1])
 def test_gradients_match_brute_force(x64, seed):
     """Reverse mode w.r.t. the points, the light, the vertices and the width, for a random
     weighting of the points (the umbra's point weighs in too)."""
