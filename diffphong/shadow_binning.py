@@ -38,12 +38,6 @@ GRID = 96
 #: the tiles per side for meshes of up to 32,768 faces (98,304 tiles, 17 bits: the key still
 #: fits), whose shadow rays test a quarter fewer triangles than at 96
 FINE_GRID = 128
-
-
-def grid_for(num_faces: int, soft: bool) -> int:
-    """The tiles per cube-face side for the shadow rays of a (padded) mesh of `num_faces`
-    faces: finer for hard shadows where the sort key allows (soft boxes are wide already)."""
-    return FINE_GRID if num_faces <= 1 << 15 and not soft else GRID
 #: levels of the distance bounds that order each tile's triangles
 BOUND_LEVELS = (1 << 15) - 1
 #: the frusta of the cube faces are widened by this much (face units), and every box too, so
@@ -64,6 +58,12 @@ DEFAULT_SLOTS = 8
 #: binned as usual, so nothing overflows)
 BIG_TILES = 512
 BIG_SLOTS = 8
+
+
+def grid_for(num_faces: int, soft: bool) -> int:
+    """The tiles per cube-face side for the shadow rays of a (padded) mesh of `num_faces`
+    faces: finer for hard shadows where the sort key allows (soft boxes are wide already)."""
+    return FINE_GRID if num_faces <= 1 << 15 and not soft else GRID
 
 
 def default_bias(vertices: np.ndarray) -> float:
@@ -367,10 +367,10 @@ def by_work(counts: Array):
 
 
 def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
-    """What both loops need: the bins, each point's direction and distance from the light,
-    its tile's start and count, the distance within which a triangle may shade it, and the
-    work order. Hard: a point's count is only its tile's triangles nearer than that distance
-    (`nearer`): the loop tests no others, and the work order groups points of similar work."""
+    """What both loops need: the bins, each point's direction q and distance d from the
+    light, its tile's start, the distance within which a triangle may shade it, which points
+    are tested at all, and each point's count of candidates. Hard: the count is only its
+    tile's triangles nearer than that distance (`nearer`): the loop tests no others."""
     capacity, wide_capacity = caps
     bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
     q = points - light_position

@@ -150,16 +150,16 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
     are 0 whatever its visibility, is not tested: its visibility is 1."""
     shadows = scene.shadows
     shape = points.shape[:-1]
-    flat, ok = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
+    flat, ok_point = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
     pairs_cap, wide_cap, slots = _capacities(scene, geometry.faces.shape[0])
     caps = (pairs_cap, wide_cap)
     out, needs = [], (jnp.int32(0), jnp.int32(0), jnp.int32(0))
     for light in scene.lights:
+        ok = ok_point
         if normals is not None:
             to_light = jax.lax.stop_gradient(light.position - flat)
             facing = jnp.sum(jax.lax.stop_gradient(normals).reshape(-1, 3) * to_light, -1)
-            lit = facing >= -1e-6 * jnp.sqrt(jnp.sum(to_light * to_light, -1))
-            ok = jnp.broadcast_to(valid, shape).reshape(-1) & lit
+            ok = ok & (facing >= -1e-6 * jnp.sqrt(jnp.sum(to_light * to_light, -1)))
         if scene.raster.mode == "soft":
             vis, need = soft_visibility(flat, ok, light.position, geometry.vertices,
                                         geometry.faces, shadows.bias, shadows.width, caps,

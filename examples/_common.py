@@ -74,6 +74,20 @@ def setup_path() -> None:
         sys.path.insert(1, root)
 
 
+def mitsuba_missing() -> dict | None:
+    """None where Mitsuba 3 runs here; else, having said why, the result an example returns
+    without it (one failed check)."""
+    from diffphong.mitsuba import MitsubaUnavailable, import_mitsuba
+
+    try:
+        import_mitsuba()
+    except MitsubaUnavailable as exc:
+        print(f"this example needs Mitsuba 3: {exc}")
+        return {"checks": [("is Mitsuba 3 available?", 0.0, 1.0, False)], "ok": False,
+                "figure": None, "unavailable": str(exc)}
+    return None
+
+
 def image_row(images, titles, path: str, scale: float = 2.2) -> None:
     """Writes linear images side by side with titles as one PNG."""
     image_grid(images, titles, path, columns=len(images), scale=scale)

@@ -118,14 +118,9 @@ def fit_case(folder: str, name: str, mesh, side: int, supersampling: int = SUPER
 def main(argv=None) -> dict:
     args = _common.parse(__doc__.splitlines()[0], argv, "fit_mitsuba")
     _common.setup_path()
-    from diffphong.mitsuba import MitsubaUnavailable, import_mitsuba
-
-    try:
-        import_mitsuba()
-    except MitsubaUnavailable as exc:
-        print(f"this example needs Mitsuba 3: {exc}")
-        return {"checks": [("is Mitsuba 3 available?", 0.0, 1.0, False)], "ok": False,
-                "figure": None, "unavailable": str(exc)}
+    missing = _common.mitsuba_missing()
+    if missing is not None:
+        return missing
     sides = (96,) if args.quick else (96, 256)
     cases = [fit_case(os.path.join(args.out, f"{name}{side}"), name, mesh, side)
              for side in sides for name, mesh in _meshes().items()]

@@ -128,14 +128,9 @@ def fit_case(folder: str, target, side: int, supersampling: int, shadows: bool) 
 def main(argv=None) -> dict:
     args = _common.parse(__doc__.splitlines()[0], argv, "fit_mitsuba_shadow")
     _common.setup_path()
-    from diffphong.mitsuba import MitsubaUnavailable, import_mitsuba
-
-    try:
-        import_mitsuba()
-    except MitsubaUnavailable as exc:
-        print(f"this example needs Mitsuba 3: {exc}")
-        return {"checks": [("is Mitsuba 3 available?", 0.0, 1.0, False)], "ok": False,
-                "figure": None, "unavailable": str(exc)}
+    missing = _common.mitsuba_missing()
+    if missing is not None:
+        return missing
     side, supersampling = (64, 4) if args.quick else (96, 6)
     folder = os.path.join(args.out, f"ball{side}")
     target, seconds = render_target(folder, side)
