@@ -57,7 +57,7 @@ class Capacities(NamedTuple):
     the tile side, and whether any face may cross the near or far plane (if none does, each
     face is one piece and clipping is skipped; a crossing face is reported as an overflow).
     `shadow_pairs`, `shadow_wide` and `shadow_slots` are the shadow binning's (pairs,
-    triangles not inside one cube face, soft occluders per point: diffphong/shadows.py; 0
+    triangles not inside one cube face, soft (point, occluder) pairs: diffphong/shadows.py; 0
     without shadows)."""
     pairs: int
     per_tile: int
@@ -418,11 +418,12 @@ def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
     per_tile = max(caps.per_tile, _pow2(int(int(stats.per_tile_needed) * 1.25) + 1), _pow2(k))
     clip = caps.clip or bool(int(stats.crossing) > 0)
     shadow = caps[4:]
-    if caps.shadow_pairs:  # grown as the rasterizer's, the soft slots to the next power of 2
+    if caps.shadow_pairs:  # grown as the rasterizer's
         pairs_needed = int(int(stats.shadow_pairs_needed) * 1.25) + 1
         shadow = (max(caps.shadow_pairs, _quarter_octave(pairs_needed)),
                   max(caps.shadow_wide, _pow2(int(int(stats.shadow_wide_needed) * 1.25) + 1)),
-                  max(caps.shadow_slots, _pow2(int(stats.shadow_slots_needed))))
+                  max(caps.shadow_slots,
+                      _quarter_octave(int(int(stats.shadow_slots_needed) * 1.25) + 1)))
     return Capacities(pairs, per_tile, caps.tile, clip, *shadow)
 
 

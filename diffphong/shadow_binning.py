@@ -51,8 +51,9 @@ COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
 #: largest soft-shadow width accepted: the binning margin assumes small angles (the chordal
 #: margin sqrt(width * logit) stays below 0.1 rad)
 MAX_WIDTH = 1e-3
-#: soft slots when nothing has been counted yet
-DEFAULT_SLOTS = 8
+#: the soft pass's kept (point, triangle) pairs, over all points, when nothing has been
+#: counted yet
+DEFAULT_SLOTS = 1 << 14
 #: triangles boxed into more than BIG_TILES tiles (a ground plane under the light) are not
 #: binned: up to BIG_SLOTS of the largest are tested by every point instead (any others are
 #: binned as usual, so nothing overflows)
@@ -206,16 +207,14 @@ def _fast_boxes(dirs, margin, xp, grid=GRID, soft=False):
     return face, box, fast
 
 
-def distance_bounds(dirs, soft: bool, xp=jnp):
-    """A lower bound of the distance from the light to each triangle (corners `dirs` from the
-    light), or for soft visibility to its plane: a triangle farther than d - bias cannot
-    shade a point at distance d."""
+def distance_bounds(dirs, xp=jnp):
+    """A lower bound of the distance from the light to each triangle's points (corners
+    `dirs` from the light): a triangle farther than d - bias cannot shade a point at
+    distance d, hard (its hit) or soft (its point seen nearest to the point's direction)."""
     a, b, c = dirs[:, 0], dirs[:, 1], dirs[:, 2]
     normal = xp.cross(b - a, c - a)
     length = xp.sqrt(xp.sum(normal * normal, -1))
     plane = xp.abs(xp.sum(normal * a, -1)) / xp.where(length > 0, length, 1.0)
-    if soft:
-        return plane
     corner = xp.min(xp.sqrt(xp.sum(dirs * dirs, -1)), -1)
     edge = xp.sqrt(xp.max(xp.stack([xp.sum((b - a) ** 2, -1), xp.sum((c - b) ** 2, -1),
                                     xp.sum((a - c) ** 2, -1)], -1), -1))
@@ -248,7 +247,7 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
         per_face[~fast] += pair_count(*general, xp=np).sum(0)
         # the big list takes the first BIG_SLOTS in the device's order: those inside one cube
         # face, then the others, each nearest first
-        bound = distance_bounds(dirs, soft, np)
+        bound = distance_bounds(dirs, np)
         level = np.floor(bound / max(bound.max(initial=0.0), 1e-30) * BOUND_LEVELS)
         near_first = np.argsort(level, kind="stable")
         ranked = np.concatenate([per_face[near_first][fast[near_first]],
@@ -290,7 +289,7 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     num_faces = dirs.shape[0]
     # nearest first, by a bound rounded down to 1 / 2^16 of the largest (still a lower bound,
     # and ascending in rank): one sort of packed int32 keys, not an argsort of floats
-    bound = distance_bounds(dirs, soft)
+    bound = distance_bounds(dirs)
     top = jnp.maximum(jnp.max(bound), 1e-30)
     level = jnp.clip(jnp.floor(bound / top * BOUND_LEVELS), 0, BOUND_LEVELS).astype(jnp.int32)
     level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
@@ -369,8 +368,8 @@ def by_work(counts: Array):
 def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
     """What both loops need: the bins, each point's direction q and distance d from the
     light, its tile's start, the distance within which a triangle may shade it, which points
-    are tested at all, and each point's count of candidates. Hard: the count is only its
-    tile's triangles nearer than that distance (`nearer`): the loop tests no others."""
+    are tested at all, and each point's count of candidates: its tile's triangles nearer
+    than that distance (`nearer`), for the loops test no others."""
     capacity, wide_capacity = caps
     bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
     q = points - light_position
@@ -379,9 +378,7 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
     limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
     first = bins.start[tile]
     valid = valid & (d > 2 * bias)
-    counts = jnp.where(valid, bins.count[tile], 0)
-    if not soft:
-        counts = nearer(bins, first, counts, limit, capacity)
+    counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0), limit, capacity)
     return bins, q, d, first, limit, valid, counts
 
 

@@ -21,7 +21,7 @@ binned: every point tests them, before its tile's, and a point they shadow tests
 Soft visibility (soft mode) is diffphong/soft_shadows.py.
 
 Capacities (the number of (tile, triangle) pairs, of triangles not inside one cube face, the
-soft slots per point) are static; the needs come back with the rasterizer's `RasterStats`, so `render` grows them like its own.
+soft pass's kept (point, triangle) pairs over all points) are static; the needs come back with the rasterizer's `RasterStats`, so `render` grows them like its own.
 """
 
 from __future__ import annotations

@@ -1,64 +1,76 @@
 """Soft shadows (soft mode; docs/SCENE_FORMAT.md, "Shadows"): a smooth visibility of the
 occluders, binned in the light's view as the hard shadow rays are (diffphong/shadows.py).
 
-Soft visibility: `prod_j (1 - D_j)` over the triangles j whose plane the segment from the
-light to P meets within the hard window (at `light + lam_j (P - light)`), with the coverage
+Soft visibility: `prod_j (1 - D_j)` over the triangles j whose point seen nearest to P's
+direction lies within the hard window (at the distance `lam_j |P - light|` from the light:
+the ray's hit where the direction is inside the triangle), with the coverage
 `D_j = sigmoid(delta_j * s_j^2 * c_j^2 / width)`: c_j is the chordal distance, on the unit
 sphere of directions around the light, from P's direction to the spherical triangle of j's
 corners, delta_j = +1 inside and -1 outside, and s_j = max(1, lam_j / (1 - lam_j)) measures an
 occluder nearer to P than to the light as seen from P. The same binning with a margin (s_j >= 1
-only shrinks it) finds the triangles of coverage above 1e-4; up to `slots` of them per point
-are kept (more is an overflow, reported as the camera's binning reports one) and their
-coverage is recomputed differentiably, so gradients reach the light, the occluders' vertices
-and the receiver.
+only shrinks it), and the distance bounds of the hard shadows, find the candidates; a cheap
+pre-test puts those that may have a coverage above 1e-4 into one list of `slots` (point,
+triangle) pairs for all points (more is an overflow, reported as the camera's binning
+reports one), where their coverage is computed exactly and differentiably, so gradients
+reach the light, the occluders' vertices and the receiver.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .shadow_binning import (CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, by_work, candidates,
-                             points_setup, soft_margin)
+from .shadow_binning import (CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, by_work,
+                             distance_bounds, points_setup, soft_margin)
 
-#: points and kept slots per step of the differentiable pass (`kept_visibility`)
-ROWS = 1024
-GROUP = 8
+#: kept pairs per step of the differentiable pass (`kept_visibility`)
+BLOCK = 1 << 15
 
 
 def coverage_terms(q, tri, light):
     """For directions q (3 arrays) from the light and triangles (9 arrays of corners): the
     signed squared chord (+ inside) from q's unit direction to the spherical triangle, the
-    line parameter lam of the triangle's plane on the segment light -> P (the ray's hit is at
-    light + lam q), and whether the triangle counts at all (nonzero area, plane not through
-    the light or parallel to q). Differentiable, finite for every input."""
+    distance of the triangle's point seen nearest to q as a fraction lam of |q| (inside: the
+    ray's hit, at light + lam q; outside: the point of its boundary in the direction nearest
+    to q's), and whether the triangle counts at all (nonzero area, plane not through the
+    light, nor parallel to that direction). Differentiable, finite for every input."""
     a = tuple(tri[i] - light[i] for i in range(3))
     b = tuple(tri[3 + i] - light[i] for i in range(3))
     c = tuple(tri[6 + i] - light[i] for i in range(3))
     normal = _cross(tuple(b[i] - a[i] for i in range(3)), tuple(c[i] - a[i] for i in range(3)))
-    det = _dot(a, _cross(b, c))
-    nq = _dot(normal, q)
-    area_ok = _dot(normal, normal) > 0
-    counts = area_ok & (det != 0) & (nq != 0)
-    lam = det / jnp.where(counts, nq, 1.0)
+    det = _dot(normal, a)  # = a . (b x c), without its cancellation in float32
     qh, ah, bh, ch = _unit(q), _unit(a), _unit(b), _unit(c)
     sign = jnp.where(det >= 0, 1.0, -1.0)
-    inside = None
-    best = None
+    inside = best = near = None
     for u, v in ((ah, bh), (bh, ch), (ch, ah)):
         n = _cross(u, v)
         side = sign * _dot(qh, n) >= 0
-        inside = side if inside is None else inside & side
         nh = _unit(n)
         s = _dot(qh, nh)
         proj = tuple(qh[i] - s * nh[i] for i in range(3))
-        within = (_dot(_cross(u, proj), n) >= 0) & (_dot(_cross(proj, v), n) >= 0)
+        within = (_dot(_cross(u, proj), n) >= 0) & (_dot(_cross(proj, v), n) >= 0) & \
+            (_dot(n, n) > 0)
         root = jnp.sqrt(jnp.maximum(1.0 - s * s, 0.0))
         to_arc = 2.0 * s * s / (1.0 + root)  # |qh - proj/|proj||^2 without cancellation
-        ends = jnp.minimum(sum((qh[i] - u[i]) ** 2 for i in range(3)),
-                           sum((qh[i] - v[i]) ** 2 for i in range(3)))
-        chord2 = jnp.where(within & (_dot(n, n) > 0), to_arc, ends)
-        best = chord2 if best is None else jnp.minimum(best, chord2)
+        to_u = sum((qh[i] - u[i]) ** 2 for i in range(3))
+        to_v = sum((qh[i] - v[i]) ** 2 for i in range(3))
+        chord2 = jnp.where(within, to_arc, jnp.minimum(to_u, to_v))
+        foot = _unit(proj)
+        point = tuple(jnp.where(within, foot[i], jnp.where(to_u <= to_v, u[i], v[i]))
+                      for i in range(3))
+        if best is None:
+            inside, best, near = side, chord2, point
+        else:
+            closer = chord2 < best
+            inside, best = inside & side, jnp.where(closer, chord2, best)
+            near = tuple(jnp.where(closer, point[i], near[i]) for i in range(3))
+    # the distance to the plane along the nearest direction (q itself inside), over |q|
+    length = jnp.sqrt(jnp.maximum(_dot(q, q), 1e-30))
+    toward = tuple(jnp.where(inside, q[i], near[i] * length) for i in range(3))
+    nq = _dot(normal, toward)
+    counts = (_dot(normal, normal) > 0) & (det != 0) & (nq != 0)
+    lam = det / jnp.where(counts, nq, 1.0)
     return jnp.where(inside, best, -best), lam, counts
 
 
@@ -73,19 +85,70 @@ def sharpening(lam, inside):
 
 
 def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
-    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed."""
+    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed:
+    `slots` is the capacity of the kept (point, triangle) pairs, over all points."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
-    kept, used, d, bins = search(*(sg(a) for a in (points, light_position, tri, bias, width)),
-                                 valid, caps, slots)
-    vis = kept_visibility(points, light_position, tri, width, sg(bias), d, kept, used)
-    return vis, (bins.needed, bins.wide_needed, jnp.max(used, initial=0))
+    pair_point, pair_face, total, d, bins = search(
+        *(sg(a) for a in (points, light_position, tri, bias, width)), valid, caps, slots)
+    # the exact test, without gradients, leaves the differentiable pass the kept pairs only
+    pair_point, pair_face, kept = _blocks(
+        lambda p, occ, dist, take: _block_terms(p, light_position, occ, width, bias, dist,
+                                                take) > 0,
+        *(sg(a) for a in (points, tri, d)), pair_point, pair_face, total, jnp.bool_(False))
+    vis = kept_visibility(points, light_position, tri, width, sg(bias), d, pair_point,
+                          pair_face, kept)
+    return vis, (bins.needed, bins.wide_needed, total)
+
+
+def cone_table(s_tri, s_light):
+    """Per triangle, seen from the light, what the search's pre-test needs (F, 6): the unit
+    direction of its corners' mean, the cosine of the angle from it to the farthest corner
+    (-2 for a triangle reaching 90 degrees or more, whose spherical triangle may leave the
+    cap: it always passes), and bounds on the distance from the light of its points (the
+    binning's lower bound, the farthest corner)."""
+    t = s_tri - s_light  # (F, 3, 3)
+    length = jnp.linalg.norm(t, axis=-1)
+    unit = t / jnp.maximum(length, 1e-30)[..., None]
+    centre = jnp.sum(unit, 1)
+    centre = centre / jnp.maximum(jnp.linalg.norm(centre, axis=-1, keepdims=True), 1e-30)
+    cos_r = jnp.min(jnp.sum(unit * centre[:, None], -1), 1)
+    return jnp.concatenate([centre, jnp.where(cos_r < 1e-3, -2.0, cos_r)[:, None],
+                            distance_bounds(t)[:, None], jnp.max(length, 1)[:, None]], 1)
+
+
+#: the pre-test's slack: relative on the window and the sharpening, absolute on the cosine
+#: (float32 rounds a cosine near 1 to 6e-8), so that it never drops a pair the exact test keeps
+PRE_SLACK = 1e-4
+COS_SLACK = 1e-5
+
+
+def _ranks(take):
+    """Each lane's count of taking lanes before it (CHUNK,), and their total: a prefix sum by
+    32-lane words and population counts (XLA's CPU cumsum of 4,096 lanes costs 4 times)."""
+    words = jnp.sum(jnp.left_shift(take.reshape(-1, 32).astype(jnp.uint32), _SHIFTS), 1,
+                    dtype=jnp.uint32)
+    per_word = jax.lax.population_count(words).astype(jnp.int32)
+    before = jnp.cumsum(per_word, dtype=jnp.int32) - per_word
+    word, lane = jnp.repeat(words, 32), jnp.repeat(before, 32)
+    return (lane + jax.lax.population_count(word & _BELOW).astype(jnp.int32),
+            jnp.sum(per_word, dtype=jnp.int32))
+
+
+_SHIFTS = np.arange(32, dtype=np.uint32)
+_BELOW = np.tile((np.uint64(1) << _SHIFTS.astype(np.uint64)) - np.uint64(1), CHUNK // 32
+                 ).astype(np.uint32)
 
 
 def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
-    """Per point its first `slots` triangles of coverage above 1e-4 (kept (N, slots), -1 for
-    none), how many it has (N,) (more than `slots` is an overflow), its distance from the
-    light (N,) and the bins. Not differentiated: every input is a constant here."""
+    """The (point, triangle) pairs that may have a coverage above 1e-4, in a list of `slots`
+    (pair_point, pair_face: N and 0 past the end), how many there are (more than `slots` is
+    an overflow), each point's distance from the light (N,) and the bins. Each candidate of
+    a point's tile passes a pre-test that only keeps more than the exact one: the window on
+    the triangle's range of distances from the light, and the cone of directions around the
+    triangle widened by the margin that the sharpening leaves at its nearest distance (the
+    exact test follows, in `soft_visibility`). Not differentiated: every input is a
+    constant here."""
     capacity = caps[0]
     num_points = s_points.shape[0]
     bins, q_all, d, first, limit, valid, counts = points_setup(
@@ -93,103 +156,124 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     # valid points first (those with no binned triangle still test the big ones): work is
     # one more than a valid point's count, and chunks with no valid point are skipped
     order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0))
-    table = s_tri.reshape(-1, 9)
-    threshold = -s_width * COVERAGE_LOGIT
-    none = jnp.int32(-1)
-    light = [s_light[i] for i in range(3)]
+    table = cone_table(s_tri, s_light)
+    half_chord = 0.5 * jnp.sqrt(s_width * COVERAGE_LOGIT)  # of the margin where s = 1
     big_used = jnp.sum(bins.big_used)
     lanes = jnp.arange(CHUNK)
 
     def one_chunk(c, state):
-        kept, used = state
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
         cnt = jnp.maximum(jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,)) - 1, 0)
         pad = c * CHUNK + lanes >= num_points  # whole chunks: the last may hold copies of 0
         base, near, ok_point = first[ids], limit[ids], valid[ids] & ~pad
         q = [q_all[ids, i] for i in range(3)]
-        lam_lo, lam_hi = s_bias / d[ids], 1.0 - s_bias / d[ids]
+        qh = _unit(q)
+        dist = d[ids]
+        t_lo, t_hi = s_bias * (1.0 - PRE_SLACK), dist - s_bias * (1.0 - PRE_SLACK)
 
-        def keep(face, live, buf, n):
-            signed, lam, ok = coverage_terms(q, [table[face, i] for i in range(9)], light)
-            inside = live & ok & (lam > lam_lo) & (lam < lam_hi)
-            take = inside & (signed * sharpening(lam, inside) > threshold)
-            buf = buf.at[lanes, jnp.where(take, n, slots)].set(face, mode="drop")
-            return buf, n + take
+        def keep(face, live, state):  # appends the lanes whose triangle passes
+            pair_point, pair_face, total = state
+            row = [table[face, i] for i in range(6)]
+            near_t, far_t = row[4] * (1.0 - PRE_SLACK), row[5] * (1.0 + PRE_SLACK)
+            inside = live & (far_t > t_lo) & (near_t < t_hi)
+            # the sharpening is at least that of the nearest point's distance
+            sharp = jnp.maximum(near_t / jnp.maximum(dist - near_t, 1e-30), 1.0)
+            x = jnp.minimum(half_chord / sharp, 1.0)  # sin of half the margin's angle
+            cos_r = row[3]
+            sin_r = jnp.sqrt(jnp.maximum(1.0 - cos_r * cos_r, 0.0))
+            reach = cos_r * (1.0 - 2.0 * x * x) - sin_r * 2.0 * x * jnp.sqrt(1.0 - x * x)
+            take = inside & (_dot(row[:3], qh) >= reach - COS_SLACK)  # cos(r + margin)
+            rank, taken = _ranks(take)
+            at = jnp.where(take & (total + rank < slots), total + rank, slots)
+            return (pair_point.at[at].set(ids, mode="drop"),
+                    pair_face.at[at].set(face, mode="drop"), total + taken)
 
-        def one(carry):
-            j, buf, n, _ = carry
-            face, live = candidates(bins, base, cnt, near, j, capacity)
-            buf, n = keep(face, live, buf, n)
-            return j + 1, buf, n, jnp.any(live)
+        def one(carry):  # the j-th of the tile's triangles nearer than the point
+            j, state = carry
+            face = bins.face[jnp.minimum(base + j, capacity - 1)]
+            return j + 1, keep(face, j < cnt, state)
 
         def one_big(carry):  # the big triangles, which every point tests
-            b, buf, n = carry
+            b, state = carry
             face = jnp.broadcast_to(bins.big_face[b], ids.shape)
-            buf, n = keep(face, ok_point & (bins.big_bound[b] < near), buf, n)
-            return b + 1, buf, n
+            return b + 1, keep(face, ok_point & (bins.big_bound[b] < near), state)
 
-        init = (jnp.int32(0), jnp.full((CHUNK, slots), none), jnp.zeros(CHUNK, jnp.int32))
-        _, buf, n = jax.lax.while_loop(lambda s: s[0] < big_used, one_big, init)
-        _, buf, n, _ = jax.lax.while_loop(lambda s: (s[0] < chunk_max[c] - 1) & s[3], one,
-                                          (jnp.int32(0), buf, n, jnp.bool_(True)))
-        ids = jnp.where(pad, num_points, ids)
-        return kept.at[ids].set(buf, mode="drop"), used.at[ids].max(n, mode="drop")
+        _, state = jax.lax.while_loop(lambda s: s[0] < big_used, one_big, (jnp.int32(0), state))
+        _, state = jax.lax.while_loop(lambda s: s[0] < chunk_max[c] - 1, one,
+                                      (jnp.int32(0), state))
+        return state
 
-    kept = jnp.full((num_points, slots), none)
-    used = jnp.zeros(num_points, jnp.int32)
+    state = (jnp.full(slots, num_points, jnp.int32), jnp.zeros(slots, jnp.int32), jnp.int32(0))
     last = chunk_max.shape[0] - 1
-    _, (kept, used) = jax.lax.while_loop(  # every chunk holding a valid point
+    _, (pair_point, pair_face, total) = jax.lax.while_loop(  # every chunk holding a valid point
         lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
-        lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), (kept, used)))
-    return kept, used, d, bins
+        lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), state))
+    return pair_point, pair_face, total, d, bins
 
 
-def _group_product(points, light, occ, width, bias, d, kept):
-    """`prod (1 - D)` over a group of kept slots (C, G) of C points (C, 3), their triangles'
-    corners occ (C, G, 3, 3) and distances d (C,) from the light; a dropped slot (-1, or
-    outside the window) counts 1 and is not differentiated (double where)."""
-    q = [points[:, None, i] - light[i] for i in range(3)]
-    signed, lam, ok = coverage_terms(q, [occ[..., i // 3, i % 3] for i in range(9)],
+def _block_terms(points, light, occ, width, bias, d, take):
+    """`-log(1 - D)` = softplus of the coverage's logit for a block of pairs: the points
+    (B, 3), their triangles' corners occ (B, 3, 3) and distances d (B,) from the light; a
+    pair that is not taken (past the list, outside the window, or of coverage up to 1e-4)
+    gives 0 and is not differentiated (double where)."""
+    q = [points[:, i] - light[i] for i in range(3)]
+    signed, lam, ok = coverage_terms(q, [occ[:, i // 3, i % 3] for i in range(9)],
                                      [light[i] for i in range(3)])
-    dd = jnp.maximum(d, 1e-30)[:, None]
+    dd = jnp.maximum(d, 1e-30)
     sg = jax.lax.stop_gradient
-    take = (kept >= 0) & ok & (sg(lam) > bias / dd) & (sg(lam) < 1.0 - bias / dd)
-    x = jnp.where(take, signed * sharpening(lam, take), 0.0) / width
-    cover = jnp.where(take, jax.nn.sigmoid(x), 0.0)
-    return jnp.prod(1.0 - cover, -1)
+    take = take & ok & (sg(lam) > bias / dd) & (sg(lam) < 1.0 - bias / dd)
+    logit = jnp.where(take, signed * sharpening(lam, take), 0.0)
+    take = take & (sg(logit) > -sg(width) * COVERAGE_LOGIT)  # coverage above 1e-4
+    return jnp.where(take, jax.nn.softplus(logit / width), 0.0)
 
 
-def kept_visibility(points, light, tri, width, bias, d, kept, used):
-    """`prod_j (1 - D_j)` over each point's kept triangles (kept (N, S), -1 for none; `used`
-    (N,) of them), differentiable in the points, the light, the triangles' corners tri
-    (F, 3, 3) and the width. The points are taken busiest first, ROWS at a time and GROUP
-    slots at a time: a scan over every (rows, group) step, each given its points, distances
-    and slots, that computes only the steps holding a kept triangle (a `cond`). Both the
-    step and its computation are rematerialized in the backward pass, so that the scan keeps
-    no intermediates of its steps and a step without work costs next to nothing."""
-    n, slots = kept.shape
-    group = min(GROUP, slots)
-    groups = -(-slots // group)
-    kept = jnp.pad(kept, ((0, 0), (0, groups * group - slots)), constant_values=-1)
-    order, work, _ = by_work(used)  # padded to whole CHUNKs, which ROWS divides
-    chunks = order.shape[0] // ROWS
-    ids, work = order.reshape(chunks, ROWS), work.reshape(chunks, ROWS)
-    slots_of = kept[ids].reshape(chunks, ROWS, groups, group).transpose(0, 2, 1, 3)
-    busy = jnp.arange(groups)[None] * group < work[:, :1]  # (chunks, groups)
-    steps = (jnp.repeat(points[ids], groups, 0), jnp.repeat(d[ids], groups, 0),
-             slots_of.reshape(chunks * groups, ROWS, group), busy.reshape(-1))
+def _blocks(fn, points, tri, d, pair_point, pair_face, total, empty):
+    """`fn(points, corners, distances, take)` over the list's pairs, BLOCK at a time: a scan
+    over the blocks that computes only those before `total` (a `cond`; `empty` fills the
+    others). With `empty` False, `fn` says which pairs to keep, and the kept ones come back
+    compacted to the front of a list as long, with their count."""
+    n = points.shape[0]
+    size = pair_point.shape[0]
+    block = min(BLOCK, size)
+    blocks = -(-size // block)
+    pad = blocks * block - size
+    padded = jnp.pad(pair_point, (0, pad), constant_values=n)
+    row = jnp.minimum(padded, n - 1)
+    k = jnp.pad(pair_face, (0, pad))
+    # gathered outside the scan, so that its steps' cotangents are slices, not whole arrays
+    xs = (points[row].reshape(blocks, block, 3), tri[k].reshape(blocks, block, 3, 3),
+          d[row].reshape(blocks, block), jnp.arange(blocks) * block)
 
     @jax.checkpoint
     def step(_, x):
-        p, dist, k, run = x
+        p, occ, dist, start = x
 
-        @jax.checkpoint
         def active(_):
-            return _group_product(p, light, tri[jnp.maximum(k, 0)], width, bias, dist, k)
+            return fn(p, occ, dist, start + jnp.arange(block) < total)
 
-        return None, jax.lax.cond(run, active, lambda _: jnp.ones(ROWS, points.dtype), None)
+        return None, jax.lax.cond(start < total, active,
+                                  lambda _: jnp.full(block, empty), None)
 
-    _, prods = jax.lax.scan(step, None, steps)
-    per_row = jnp.prod(prods.reshape(chunks, groups, ROWS), 1).reshape(-1)
-    target = jnp.where(work.reshape(-1) > 0, ids.reshape(-1), n)
-    return jnp.ones(n, points.dtype).at[target].set(per_row, mode="drop")
+    _, out = jax.lax.scan(step, None, xs)
+    out = out.reshape(-1)
+    if out.dtype != jnp.bool_:
+        return out, padded
+    at = jnp.where(out, jnp.cumsum(out, dtype=jnp.int32) - 1, blocks * block)
+    kept = jnp.sum(out, dtype=jnp.int32)
+    return (jnp.full(size, n, jnp.int32).at[at].set(padded, mode="drop"),
+            jnp.zeros(size, jnp.int32).at[at].set(k, mode="drop"), kept)
+
+
+def kept_visibility(points, light, tri, width, bias, d, pair_point, pair_face, total):
+    """`prod_j (1 - D_j)` over each point's kept triangles, the list of (pair_point,
+    pair_face) pairs of which the first `total` count, differentiable in the points (N, 3),
+    the light, the triangles' corners tri (F, 3, 3) and the width. Computed as
+    `exp(-sum_j softplus(x_j))`, x_j the logit of D_j (1 - sigmoid(x) = exp(-softplus(x))),
+    which is the product without its underflow: a triangle of D = 1 in floating point
+    leaves the others' gradients. The pairs are taken BLOCK at a time (`_blocks`), each
+    rematerialized in the backward pass."""
+    terms, padded = _blocks(
+        lambda p, occ, dist, take: _block_terms(p, light, occ, width, bias, dist, take),
+        points, tri, d, pair_point, pair_face, total, jnp.zeros((), points.dtype))
+    n = points.shape[0]
+    return jnp.exp(-jax.ops.segment_sum(terms, padded, n + 1)[:n])

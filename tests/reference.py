@@ -626,17 +626,23 @@ def _unit(v):
 def soft_coverage(points, position, triangles):
     """(None, (N, F) inside, (N, F) c^2) of docs/SCENE_FORMAT.md's soft shadows: c the chord on
     the unit sphere around the light from the point's direction to the spherical triangle of
-    the corners' directions, inside where the direction lies in it; and (N, F) the
-    parameter lam of the triangle's plane on the segment light -> point (hit at
-    light + lam (point - light)), NaN where the triangle has zero area or its plane holds the
-    light or the segment's direction."""
-    q = _unit(points - position)[:, None, :]  # (N, 1, 3)
-    corners = _unit(triangles - position)[None]  # (1, F, 3, 3)
+    the corners' directions, inside where the direction lies in it; and (N, F) lam: the
+    distance from the light of the triangle's point seen nearest to the point's direction
+    (inside: where the ray meets the triangle's plane; outside: the point of the nearest
+    edge, or corner, in the direction nearest to it) over the point's distance, NaN where the
+    triangle has zero area or its plane holds the light or the ray's direction."""
+    rel_points = points - position
+    dist = np.linalg.norm(rel_points, axis=-1)
+    q = _unit(rel_points)[:, None, :]  # (N, 1, 3)
+    rel = triangles - position  # (F, 3, 3)
+    corners = _unit(rel)[None]  # (1, F, 3, 3)
     a, b, c = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
     sign = np.sign(np.sum(a * np.cross(b, c), -1))
-    chord2 = np.full(np.broadcast_shapes(q.shape[:2], a.shape[:2]), np.inf)
-    inside = np.ones_like(chord2, dtype=bool)
-    for u, v in ((a, b), (b, c), (c, a)):
+    shape = np.broadcast_shapes(q.shape[:2], a.shape[:2])
+    chord2, reach = np.full(shape, np.inf), np.full(shape, np.nan)
+    inside = np.ones(shape, dtype=bool)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        u, v = corners[..., i, :], corners[..., j, :]
         n = np.cross(u, v)
         inside &= sign * np.sum(q * n, -1) >= 0
         on_circle = _unit(q - np.sum(q * _unit(n), -1, keepdims=True) * _unit(n))
@@ -644,24 +650,37 @@ def soft_coverage(points, position, triangles):
                   & (np.sum(np.cross(on_circle, v) * n, -1) >= 0)
                   & (np.linalg.norm(n, axis=-1) > 0))
         to_arc = np.sum((q - on_circle) ** 2, -1)
-        ends = np.minimum(np.sum((q - u) ** 2, -1), np.sum((q - v) ** 2, -1))
-        chord2 = np.minimum(chord2, np.where(within, to_arc, ends))
+        to_u, to_v = np.sum((q - u) ** 2, -1), np.sum((q - v) ** 2, -1)
+        here = np.where(within, to_arc, np.minimum(to_u, to_v))
+        # the edge's point in the direction on_circle, from the two rays' closest approach
+        start, edge = rel[None, :, i], rel[None, :, j] - rel[None, :, i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ee, ef, ff = (np.sum(edge * edge, -1), np.sum(edge * on_circle, -1), 1.0)
+            sf, se = np.sum(start * on_circle, -1), np.sum(start * edge, -1)
+            t = (ef * sf - ff * se) / (ee * ff - ef * ef)
+        on_edge = np.linalg.norm(start + t[..., None] * edge, axis=-1)
+        corner = np.where(to_u <= to_v, np.linalg.norm(start, axis=-1),
+                          np.linalg.norm(rel[None, :, j], axis=-1))
+        closer = here < chord2
+        chord2 = np.where(closer, here, chord2)
+        reach = np.where(closer, np.where(within, on_edge, corner), reach)
     coverage = (None, inside, chord2)
-    rel = triangles - position  # (F, 3, 3)
     normal = np.cross(rel[:, 1] - rel[:, 0], rel[:, 2] - rel[:, 0])
     det = np.sum(rel[:, 0] * np.cross(rel[:, 1], rel[:, 2]), -1)
-    nq = (points - position) @ normal.T  # (N, F)
+    nq = rel_points @ normal.T  # (N, F)
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam = np.where((np.linalg.norm(normal, axis=-1) > 0) & (det != 0) & (nq != 0),
-                       det / nq, np.nan)
+        hit = np.where(nq != 0, det / nq, np.nan)
+        lam = np.where(inside, hit, reach / dist[:, None])
+    lam = np.where((np.linalg.norm(normal, axis=-1) > 0) & (det != 0), lam, np.nan)
     return coverage, lam
 
 
 def visibility(scene: Scene, points, position, chunk: int = 512) -> np.ndarray:
     """The page's shadow rays from points (N, 3) to a light: 1 where no triangle of the
     scene (every object, either side) meets P + t L with bias < t < d - bias, else 0. In
-    soft mode the product of (1 - coverage) over the triangles whose plane the segment meets
-    within the same window and whose coverage exceeds 1e-4 (docs/SCENE_FORMAT.md)."""
+    soft mode the product of (1 - coverage) over the triangles whose point seen nearest to
+    the point's direction lies within the same window of distances from the light and whose
+    coverage exceeds 1e-4 (docs/SCENE_FORMAT.md)."""
     out = np.ones(len(points))
     b = scene.shadow_bias
     for start in range(0, len(points), chunk):

@@ -54,8 +54,8 @@ def _points(vertices):
     return points, valid
 
 
-def _reference(points, valid, light, vertices, faces, bias, width):
-    """The documented visibility and, per point, the number of triangles taking part."""
+def _coverage(points, valid, light, vertices, faces, bias, width):
+    """Every point's coverage by every triangle (N, F), and which of them take part."""
     tri = vertices[faces] - light  # (F, 3, 3) corners from the light
     q = points - light  # (N, 3)
     dist = jnp.sqrt(jnp.sum(q * q, -1))
@@ -64,10 +64,8 @@ def _reference(points, valid, light, vertices, faces, bias, width):
     det = jnp.einsum("fi,fi->f", tri[:, 0], jnp.cross(tri[:, 1], tri[:, 2]))
     normal = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     nq = jnp.einsum("fi,ni->nf", normal, q)
-    counts = (jnp.sum(normal * normal, -1) > 0) & (det != 0) & (nq != 0)
-    lam = det / jnp.where(counts, nq, 1.0)  # the plane at light + lam (P - light)
-    inside = jnp.ones(counts.shape, bool)
-    chord2 = jnp.full(counts.shape, jnp.inf)
+    inside = jnp.ones(nq.shape, bool)
+    chords, reach = [], []  # per edge: the chord to it and its 3D point seen nearest to q
     for a, b in ((0, 1), (1, 2), (2, 0)):
         u, v = unit[None, :, a], unit[None, :, b]
         n = jnp.cross(u, v)
@@ -78,8 +76,23 @@ def _reference(points, valid, light, vertices, faces, bias, width):
         on_arc = (jnp.sum(jnp.cross(u, foot) * n, -1) >= 0) & \
             (jnp.sum(jnp.cross(foot, v) * n, -1) >= 0)
         to_circle = 2 * s * s / (1 + jnp.sqrt(jnp.maximum(1 - s * s, 0)))  # 2 (1 - cos)
-        ends = jnp.minimum(jnp.sum((qh - u) ** 2, -1), jnp.sum((qh - v) ** 2, -1))
-        chord2 = jnp.minimum(chord2, jnp.where(on_arc, to_circle, ends))
+        to_u, to_v = jnp.sum((qh - u) ** 2, -1), jnp.sum((qh - v) ** 2, -1)
+        chords.append(jnp.where(on_arc, to_circle, jnp.minimum(to_u, to_v)))
+        # the edge's point A + t (B - A) in the foot's direction: (A + t E) x foot = 0
+        start, edge = tri[None, :, a], tri[None, :, b] - tri[None, :, a]
+        ef = jnp.cross(edge, foot)
+        t = -jnp.sum(jnp.cross(start, foot) * ef, -1) / jnp.sum(ef * ef, -1)
+        on_edge = jnp.linalg.norm(start + t[..., None] * edge, axis=-1)
+        corner = jnp.where(to_u <= to_v, jnp.linalg.norm(start, axis=-1),
+                           jnp.linalg.norm(tri[None, :, b], axis=-1))
+        reach.append(jnp.where(on_arc, on_edge, corner))
+    chords, reach = jnp.stack(chords), jnp.stack(reach)
+    nearest = jnp.argmin(chords, 0)[None]
+    chord2 = jnp.take_along_axis(chords, nearest, 0)[0]
+    counts = (jnp.sum(normal * normal, -1) > 0) & (det != 0) & (~inside | (nq != 0))
+    # inside: the ray's hit on the plane; outside: the nearest edge point's distance
+    lam = jnp.where(inside, det / jnp.where(counts, nq, 1.0),
+                    jnp.take_along_axis(reach, nearest, 0)[0] / dist[:, None])
     lo, hi = bias / dist[:, None], 1 - bias / dist[:, None]
     window = counts & (jax.lax.stop_gradient(lam) > lo) & (jax.lax.stop_gradient(lam) < hi)
     ratio = jnp.maximum(jnp.where(window, lam, 0.5) / (1 - jnp.where(window, lam, 0.5)), 1.0)
@@ -87,8 +100,13 @@ def _reference(points, valid, light, vertices, faces, bias, width):
     # (clipped: beyond +-60 the coverage is 0 or 1 to float64, and exp stays finite)
     cover = jnp.where(window, 1 / (1 + jnp.exp(-jnp.clip(x, -60, 60))), 0.0)
     take = window & (jax.lax.stop_gradient(cover) > 1e-4) & valid[:, None]
-    factor = jnp.where(take, 1 - cover, 1.0)
-    return jnp.prod(factor, -1), jnp.sum(take, -1)
+    return cover, take
+
+
+def _reference(points, valid, light, vertices, faces, bias, width):
+    """The documented visibility and, per point, the number of triangles taking part."""
+    cover, take = _coverage(points, valid, light, vertices, faces, bias, width)
+    return jnp.prod(jnp.where(take, 1 - cover, 1.0), -1), jnp.sum(take, -1)
 
 
 def _inputs(dtype):
@@ -99,7 +117,7 @@ def _inputs(dtype):
             cast(BIAS), cast(WIDTH))
 
 
-def _ours(points, valid, light, vertices, faces, bias, width, slots=16):
+def _ours(points, valid, light, vertices, faces, bias, width, slots=4096):
     return soft_visibility(points, valid, light, vertices, faces, bias, width, CAPS, slots)
 
 
@@ -122,17 +140,20 @@ def test_scene_covers_the_cases(x64):
 
 def test_values_and_slots_match_brute_force(x64):
     args = _inputs(jnp.float64)
+    valid = np.asarray(args[1])
     ref, count = _reference(*args)
     vis, needs = jax.jit(_ours)(*args)
     np.testing.assert_allclose(np.asarray(vis), np.asarray(ref), rtol=0, atol=1e-12)
-    assert int(needs[2]) == int(count.max())
+    # the search's pre-test keeps every pair the formula keeps, and not many more: the
+    # floor's two triangles, whose cones it cannot use, pass for every floor point
+    assert int(count.sum()) <= int(needs[2]) <= 4 * int(count.sum()) + 2 * int(np.sum(valid))
 
 
 def test_overflowing_slots_are_reported(x64):
     args = _inputs(jnp.float64)
     _, count = _reference(*args)
-    _, needs = jax.jit(lambda *a: _ours(*a, slots=1))(*args)
-    assert int(needs[2]) == int(count.max()) > 1
+    _, needs = jax.jit(lambda *a: _ours(*a, slots=4))(*args)
+    assert int(needs[2]) >= int(count.sum()) > 4
 
 
 @pytest.mark.slow  # ~20 s cold each
@@ -178,3 +199,77 @@ def test_float32_values_match_brute_force(x64):
     grads = jax.grad(_loss(_ours, jnp.ones(ref.shape[0])), argnums=(0, 1, 2, 3))(
         *(lambda p, v, l, vv, f, b, w: (p, l, vv, w, v, f, b))(*_inputs(jnp.float32)))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def _clutter(seed):
+    """A floor under a light and 60 random triangles between them: sizes from 1e-3 to 3 (so
+    slivers, and triangles reaching past 90 degrees from the light), random orientations,
+    some nearly edge-on to the light; points on the floor and on the triangles themselves."""
+    rng = np.random.default_rng(seed)
+    floor = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 4], [-4, 0, 4]], np.float64)
+    centres = np.stack([rng.uniform(-1.5, 1.5, 60), rng.uniform(0.2, 2.9, 60),
+                        rng.uniform(-1.5, 1.5, 60)], -1)
+    sizes = np.exp(rng.uniform(np.log(1e-3), np.log(3.0), 60))[:, None, None]
+    corners = centres[:, None] + sizes * rng.normal(size=(60, 3, 3))
+    corners[:5, :, 1] = centres[:5, None, 1]  # flat, at the light's height range
+    vertices = np.concatenate([floor, corners.reshape(-1, 3)])
+    faces = np.concatenate([[[0, 2, 1], [0, 3, 2]], 4 + np.arange(180).reshape(60, 3)])
+    xs = rng.uniform(-3, 3, (400, 2))
+    on_floor = np.stack([xs[:, 0], np.zeros(400), xs[:, 1]], -1)
+    bary = rng.dirichlet(np.ones(3), 200)
+    on_tri = np.einsum("nk,nkc->nc", bary, corners[rng.integers(0, 60, 200)])
+    points = np.concatenate([on_floor, on_tri])
+    return points, np.ones(len(points), bool), vertices, faces.astype(np.int32)
+
+
+@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float32"),
+                                                (2, 1e-5, "float32")])
+def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
+    """The search's cheap pre-test (window and widened cone) drops no pair of coverage
+    above 1e-4 (float64 formula; in float32, none above 1.2e-4, off the cut's rounding)."""
+    from diffphong.soft_shadows import search
+
+    points, valid, vertices, faces = _clutter(seed)
+    cast = lambda a: jnp.asarray(a, dtype)
+    cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
+                            jnp.asarray(faces), BIAS, width)
+    tri = cast(vertices)[jnp.asarray(faces)]
+    slots = 1 << 15
+    caps = (1 << 20, 256)
+    pair_point, pair_face, total, _, bins = jax.jit(
+        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
+        cast(points), cast(LIGHT), tri, cast(BIAS), cast(width))
+    total = int(total)
+    assert total <= slots and int(bins.needed) <= caps[0] and int(bins.wide_needed) <= caps[1]
+    found = np.zeros(cover.shape, bool)
+    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
+    must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
+    assert must.sum() > 200  # the scene has shadows to find
+    assert not np.any(must & ~found), np.argwhere(must & ~found)[:5]
+
+
+def test_float32_fine_sphere_does_not_shadow_its_lit_cap():
+    """A 20,480-face sphere 4 units from the light: in float32, the lit points away from
+    the terminator (N.L > 0.1, where no face of a convex mesh can cover them) keep
+    visibility 1. Each face's distance to its plane from the light was once computed as
+    a . (b x c) of corners 4 units out, whose cancellation left whole faces darkened."""
+    from data_synth.meshes import icosphere
+
+    vertices, faces = icosphere(5)
+    vertices = np.asarray(vertices, np.float64)
+    tri = vertices[faces]
+    light = np.array([2.0, 2.0, 3.0])
+    rng = np.random.default_rng(0)
+    bary = rng.dirichlet(np.ones(3), len(faces))
+    points = np.einsum("fk,fkc->fc", bary, tri)
+    normals = points / np.linalg.norm(points, axis=-1, keepdims=True)
+    to_light = light - points
+    facing = np.sum(normals * to_light, -1) / np.linalg.norm(to_light, axis=-1)
+    lit = facing > 0.1
+    assert lit.sum() > 4000
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    vis, needs = jax.jit(lambda p, l, v: soft_visibility(
+        p, jnp.asarray(lit), l, v, jnp.asarray(faces, jnp.int32), f32(2.3e-4), f32(1e-4),
+        (1 << 21, 1 << 14), 1 << 20))(f32(points), f32(light), f32(vertices))
+    assert int(needs[0]) <= 1 << 21 and int(needs[1]) <= 1 << 14 and int(needs[2]) <= 1 << 20
+    np.testing.assert_array_equal(np.asarray(vis)[lit], 1.0)

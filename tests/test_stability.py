@@ -254,7 +254,7 @@ def test_cases_are_what_they_claim(results):
 
 
 SHADOW_CAPS = Capacities(pairs=8192, per_tile=512, shadow_pairs=1 << 18, shadow_wide=256,
-                         shadow_slots=32)
+                         shadow_slots=1 << 14)
 
 
 def write_shadow_scene(folder):
