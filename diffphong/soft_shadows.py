@@ -21,11 +21,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .shadow_binning import (CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, by_work,
-                             distance_bounds, points_setup, soft_margin)
+from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, bin_faces, by_work,
+                             distance_bounds, grid_for, nearer, point_tiles, points_setup,
+                             soft_margin)
 
 #: kept pairs per step of the differentiable pass (`kept_visibility`)
 BLOCK = 1 << 15
+#: triangles at least NEAR_SPLIT times a point's distance from the light (all their points
+#: are) shade it with a sharpening of at least NEAR_SPLIT / (1 - NEAR_SPLIT) = 4, so they are
+#: found in a second binning whose margin is a quarter of the first's
+NEAR_SPLIT = 0.8
 
 
 def coverage_terms(q, tri, light):
@@ -89,7 +94,7 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     `slots` is the capacity of the kept (point, triangle) pairs, over all points."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
-    pair_point, pair_face, total, d, bins = search(
+    pair_point, pair_face, total, d, needs = search(
         *(sg(a) for a in (points, light_position, tri, bias, width)), valid, caps, slots)
     # the exact test, without gradients, leaves the differentiable pass the kept pairs only
     pair_point, pair_face, kept = _blocks(
@@ -98,7 +103,7 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
         *(sg(a) for a in (points, tri, d)), pair_point, pair_face, total, jnp.bool_(False))
     vis = kept_visibility(points, light_position, tri, width, sg(bias), d, pair_point,
                           pair_face, kept)
-    return vis, (bins.needed, bins.wide_needed, total)
+    return vis, needs + (total,)
 
 
 def cone_table(s_tri, s_light):
@@ -143,22 +148,39 @@ _BELOW = np.tile((np.uint64(1) << _SHIFTS.astype(np.uint64)) - np.uint64(1), CHU
 def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     """The (point, triangle) pairs that may have a coverage above 1e-4, in a list of `slots`
     (pair_point, pair_face: N and 0 past the end), how many there are (more than `slots` is
-    an overflow), each point's distance from the light (N,) and the bins. Each candidate of
-    a point's tile passes a pre-test that only keeps more than the exact one: the window on
-    the triangle's range of distances from the light, and the cone of directions around the
-    triangle widened by the margin that the sharpening leaves at its nearest distance (the
-    exact test follows, in `soft_visibility`). Not differentiated: every input is a
-    constant here."""
+    an overflow), each point's distance from the light (N,) and the binnings' (pairs, wide)
+    needs. Each candidate of a point's tile passes a pre-test that only keeps more than the
+    exact one: the window on the triangle's range of distances from the light, and the cone
+    of directions around the triangle widened by the margin that the sharpening leaves at
+    its nearest distance (the exact test follows, in `soft_visibility`). Not
+    differentiated: every input is a constant here."""
     capacity = caps[0]
     num_points = s_points.shape[0]
-    bins, q_all, d, first, limit, valid, counts = points_setup(
-        s_points, valid, s_light, s_tri, s_bias, soft_margin(s_width), caps, True)
+    margin = soft_margin(s_width)
+    bins, q_all, d, first, limit, valid, _ = points_setup(
+        s_points, valid, s_light, s_tri, s_bias, margin, caps, True)
+    # far triangles (below NEAR_SPLIT d) from the bins of the full margin, near ones from
+    # those of the sharpened margin: each triangle from one of them
+    sharp_bins = bin_faces(s_tri - s_light, margin * (1.0 - NEAR_SPLIT) / NEAR_SPLIT,
+                           capacity, caps[1], True)
+    tile = point_tiles(q_all, grid_for(s_tri.shape[0], True))
+    split = jnp.minimum(NEAR_SPLIT * d, limit)
+    far_count = nearer(bins, first, jnp.where(valid, bins.count[tile], 0), split, capacity)
+    sharp_first = sharp_bins.start[tile]
+    in_tile = jnp.where(valid, sharp_bins.count[tile], 0)
+    skip = nearer(sharp_bins, sharp_first, in_tile, split, capacity)
+    sharp_first = sharp_first + skip
+    counts = far_count + nearer(sharp_bins, sharp_bins.start[tile], in_tile, limit,
+                                capacity) - skip
+    faces = jnp.concatenate([bins.face, sharp_bins.face])
     # valid points first (those with no binned triangle still test the big ones): work is
     # one more than a valid point's count, and chunks with no valid point are skipped
     order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0))
     table = cone_table(s_tri, s_light)
     half_chord = 0.5 * jnp.sqrt(s_width * COVERAGE_LOGIT)  # of the margin where s = 1
-    big_used = jnp.sum(bins.big_used)
+    far_big, sharp_big = jnp.sum(bins.big_used), jnp.sum(sharp_bins.big_used)
+    big_face = jnp.concatenate([bins.big_face, sharp_bins.big_face])
+    big_bound = jnp.concatenate([bins.big_bound, sharp_bins.big_bound])
     lanes = jnp.arange(CHUNK)
 
     def one_chunk(c, state):
@@ -166,13 +188,20 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
         cnt = jnp.maximum(jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,)) - 1, 0)
         pad = c * CHUNK + lanes >= num_points  # whole chunks: the last may hold copies of 0
         base, near, ok_point = first[ids], limit[ids], valid[ids] & ~pad
+        far_cnt, sharp_base, cut = far_count[ids], sharp_first[ids] - far_count[ids], split[ids]
         q = [q_all[ids, i] for i in range(3)]
         qh = _unit(q)
         dist = d[ids]
         t_lo, t_hi = s_bias * (1.0 - PRE_SLACK), dist - s_bias * (1.0 - PRE_SLACK)
 
-        def keep(face, live, state):  # appends the lanes whose triangle passes
+        def append(face, take, state):
             pair_point, pair_face, total = state
+            rank, taken = _ranks(take)
+            at = jnp.where(take & (total + rank < slots), total + rank, slots)
+            return (pair_point.at[at].set(ids, mode="drop"),
+                    pair_face.at[at].set(face, mode="drop"), total + taken)
+
+        def keep(face, live, state):  # appends the lanes whose triangle passes
             row = [table[face, i] for i in range(6)]
             near_t, far_t = row[4] * (1.0 - PRE_SLACK), row[5] * (1.0 + PRE_SLACK)
             inside = live & (far_t > t_lo) & (near_t < t_hi)
@@ -183,22 +212,26 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
             sin_r = jnp.sqrt(jnp.maximum(1.0 - cos_r * cos_r, 0.0))
             reach = cos_r * (1.0 - 2.0 * x * x) - sin_r * 2.0 * x * jnp.sqrt(1.0 - x * x)
             take = inside & (_dot(row[:3], qh) >= reach - COS_SLACK)  # cos(r + margin)
-            rank, taken = _ranks(take)
-            at = jnp.where(take & (total + rank < slots), total + rank, slots)
-            return (pair_point.at[at].set(ids, mode="drop"),
-                    pair_face.at[at].set(face, mode="drop"), total + taken)
+            return append(face, take, state)
 
-        def one(carry):  # the j-th of the tile's triangles nearer than the point
-            j, state = carry
-            face = bins.face[jnp.minimum(base + j, capacity - 1)]
-            return j + 1, keep(face, j < cnt, state)
+        def one(carry):  # the j-th of the tile's triangles nearer than the point: the far
+            j, state = carry  # ones', then the near ones'
+            slot = jnp.where(j < far_cnt, jnp.minimum(base + j, capacity - 1),
+                             capacity + jnp.minimum(sharp_base + j, capacity - 1))
+            return j + 1, keep(faces[slot], j < cnt, state)
 
-        def one_big(carry):  # the big triangles, which every point tests
-            b, state = carry
-            face = jnp.broadcast_to(bins.big_face[b], ids.shape)
-            return b + 1, keep(face, ok_point & (bins.big_bound[b] < near), state)
+        def one_big(carry):  # the big triangles, which every point tests: exactly, for
+            i, state = carry  # their cones (a ground plane's) would pass them all
+            slot = jnp.where(i < far_big, i, BIG_SLOTS + i - far_big)
+            sharp = slot >= BIG_SLOTS
+            lo, hi = jnp.where(sharp, cut, 0.0), jnp.where(sharp, near, cut)
+            face = jnp.broadcast_to(big_face[slot], ids.shape)
+            take = _block_terms(s_points[ids], s_light, s_tri[face], s_width, s_bias, dist,
+                                ok_point & (big_bound[slot] >= lo) & (big_bound[slot] < hi))
+            return i + 1, append(face, take > 0, state)
 
-        _, state = jax.lax.while_loop(lambda s: s[0] < big_used, one_big, (jnp.int32(0), state))
+        _, state = jax.lax.while_loop(lambda s: s[0] < far_big + sharp_big, one_big,
+                                      (jnp.int32(0), state))
         _, state = jax.lax.while_loop(lambda s: s[0] < chunk_max[c] - 1, one,
                                       (jnp.int32(0), state))
         return state
@@ -208,7 +241,9 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     _, (pair_point, pair_face, total) = jax.lax.while_loop(  # every chunk holding a valid point
         lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), state))
-    return pair_point, pair_face, total, d, bins
+    needs = (jnp.maximum(bins.needed, sharp_bins.needed),
+             jnp.maximum(bins.wide_needed, sharp_bins.wide_needed))
+    return pair_point, pair_face, total, d, needs
 
 
 def _block_terms(points, light, occ, width, bias, d, take):

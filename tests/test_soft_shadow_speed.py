@@ -202,23 +202,42 @@ def test_float32_values_match_brute_force(x64):
 
 
 def _clutter(seed):
-    """A floor under a light and 60 random triangles between them: sizes from 1e-3 to 3 (so
-    slivers, and triangles reaching past 90 degrees from the light), random orientations,
-    some nearly edge-on to the light; points on the floor and on the triangles themselves."""
+    """A floor under a light, 60 random triangles between them (sizes from 1e-3 to 3: so
+    slivers, and triangles reaching past 90 degrees from the light; random orientations,
+    some nearly edge-on to the light) and 30 small ones hovering just above the floor, whose
+    sharpened penumbrae come from the second binning; points on the floor, many of them
+    near the hovering triangles' shadows, and on the triangles themselves."""
     rng = np.random.default_rng(seed)
-    floor = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 4], [-4, 0, 4]], np.float64)
+    floor = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 3], [-4, 0, 4]], np.float64)
     centres = np.stack([rng.uniform(-1.5, 1.5, 60), rng.uniform(0.2, 2.9, 60),
                         rng.uniform(-1.5, 1.5, 60)], -1)
     sizes = np.exp(rng.uniform(np.log(1e-3), np.log(3.0), 60))[:, None, None]
     corners = centres[:, None] + sizes * rng.normal(size=(60, 3, 3))
     corners[:5, :, 1] = centres[:5, None, 1]  # flat, at the light's height range
+    low = np.stack([rng.uniform(-2, 2, 30), rng.uniform(0.3, 0.7, 30),
+                    rng.uniform(-2, 2, 30)], -1)
+    hover = low[:, None] + rng.uniform(0.05, 0.3, (30, 1, 1)) * rng.normal(size=(30, 3, 3)) \
+        * np.array([1.0, 0.1, 1.0])
+    hover[..., 1] = np.maximum(hover[..., 1], 0.01)
+    corners = np.concatenate([corners, hover])
     vertices = np.concatenate([floor, corners.reshape(-1, 3)])
-    faces = np.concatenate([[[0, 2, 1], [0, 3, 2]], 4 + np.arange(180).reshape(60, 3)])
+    faces = np.concatenate([[[0, 2, 1], [0, 3, 2]], 4 + np.arange(270).reshape(90, 3)])
     xs = rng.uniform(-3, 3, (400, 2))
     on_floor = np.stack([xs[:, 0], np.zeros(400), xs[:, 1]], -1)
+    # in the penumbrae of the hovering triangles: just outside the edges of their shadows
+    shade = LIGHT + (hover - LIGHT) * (LIGHT[1] / (LIGHT[1] - hover[..., 1:2]))  # (30, 3, 3)
+    edge = rng.integers(0, 3, 900)
+    start, end = shade[np.arange(900) // 30, edge], shade[np.arange(900) // 30, (edge + 1) % 3]
+    along = start + rng.uniform(0, 1, (900, 1)) * (end - start)
+    out = along - shade[np.arange(900) // 30].mean(1)
+    out -= np.sum(out * (end - start), -1, keepdims=True) * (end - start) / np.sum(
+        (end - start) ** 2, -1, keepdims=True)
+    near = along + rng.uniform(0, 0.06, (900, 1)) * out / np.linalg.norm(out, axis=-1,
+                                                                         keepdims=True)
+    near[:, 1] = 0.0
     bary = rng.dirichlet(np.ones(3), 200)
-    on_tri = np.einsum("nk,nkc->nc", bary, corners[rng.integers(0, 60, 200)])
-    points = np.concatenate([on_floor, on_tri])
+    on_tri = np.einsum("nk,nkc->nc", bary, corners[rng.integers(0, 90, 200)])
+    points = np.concatenate([on_floor, near, on_tri])
     return points, np.ones(len(points), bool), vertices, faces.astype(np.int32)
 
 
@@ -236,11 +255,11 @@ def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
     tri = cast(vertices)[jnp.asarray(faces)]
     slots = 1 << 15
     caps = (1 << 20, 256)
-    pair_point, pair_face, total, _, bins = jax.jit(
+    pair_point, pair_face, total, _, needs = jax.jit(
         lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
         cast(points), cast(LIGHT), tri, cast(BIAS), cast(width))
     total = int(total)
-    assert total <= slots and int(bins.needed) <= caps[0] and int(bins.wide_needed) <= caps[1]
+    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
     found = np.zeros(cover.shape, bool)
     found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
     must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
