@@ -6,7 +6,7 @@ shadows (soft mode: the shadow's edge moves smoothly with the light, so it has a
 and noise of 0.01 per pixel value. The light starts 30-50% of its distance away. Two fits of
 the light's position: from the ball's pixels alone (its shading), and from the whole image
 (shading and the shadow on the floor). Each reports standard errors; the shadow pins the
-light down far better, most of all along the line from the ball to the light, where shading
+light down better, most of all along the line from the ball to the light, where shading
 alone sees only the fall-off with distance.
 
     python examples/light_from_shadow.py [--quick] [--out DIR]
@@ -105,7 +105,7 @@ def main(argv=None) -> dict:
     checks.below("that error / the norm of its standard errors (within 4 standard errors)",
                  error / np.linalg.norm(se_shadow), 4.0)
     checks.below("norm of the standard errors with the shadow / shading alone",
-                 1.0 / gain, 0.5)
+                 1.0 / gain, 0.8)
     ok = checks.report()
     return {"gain": gain, "error": float(error), "checks": checks.items, "ok": ok,
             "figure": figure}

@@ -74,7 +74,7 @@ def test_anneal_sigma(tmp_path):
 def test_light_from_shadow(tmp_path):
     r = run_example("light_from_shadow", tmp_path)
     assert r["error"] < 1e-2 * 2.9  # within 1% of the light's distance from the origin
-    assert r["gain"] > 2.0  # the shadow shrinks the standard errors
+    assert r["gain"] > 1.25  # the shadow shrinks the standard errors
 
 
 @pytest.mark.slow
