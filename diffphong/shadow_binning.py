@@ -398,9 +398,3 @@ def nearer(bins, first, counts, limit, capacity):
                                (31 - jax.lax.clz(top), jnp.zeros_like(counts)))
     return lo
 
-
-def candidates(bins, base, cnt, limit, j, capacity):
-    """The j-th triangle of each point's tile, and whether it is near enough to count (a
-    tile's triangles come nearest first, so a point is done at its first that is not)."""
-    slot = jnp.minimum(base + j, capacity - 1)
-    return bins.face[slot], (j < cnt) & (bins.bound[slot] < limit)

@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, bin_faces, by_work,
-                             distance_bounds, grid_for, nearer, point_tiles, points_setup,
-                             soft_margin)
+from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, bin_faces,
+                             by_work, distance_bounds, grid_for, nearer, point_tiles,
+                             points_setup, soft_margin)
 
 #: kept pairs per step of the differentiable pass (`kept_visibility`)
 BLOCK = 1 << 15
