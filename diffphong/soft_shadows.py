@@ -91,7 +91,8 @@ def sharpening(lam, inside):
 
 def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
     """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed:
-    `slots` is the capacity of the kept (point, triangle) pairs, over all points."""
+    `slots` is the capacity of the search's list of (point, triangle) pairs that may count,
+    over all points (`search`)."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
     pair_point, pair_face, total, d, needs = search(
