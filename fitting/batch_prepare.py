@@ -28,7 +28,7 @@ import numpy as np
 
 from diffphong import (Capacities, DiffphongError, Scene, canonicalize, capacity_key, caches,
                        counted_capacities, grow_until_fits, pad_scene, rasterize_geometry,
-                       scene_geometry, shadow_visibility)
+                       reserve_shadow_capacities, scene_geometry, shadow_visibility)
 from diffphong import shadows as shadow_module
 
 from .batch_padding import (Shapes, check_structures, pad, pad_geometry, padded,
@@ -135,15 +135,18 @@ def _with_shadow_capacities(scenes, pairs: int, wide: int, slots: int):
 def common_shadow_capacities(scenes: Sequence[Scene], moving: bool) -> list:
     """`scenes` (padded, with shadows) with one set of static shadow capacities: the largest
     that any of them needs, as counted on the host (`shadows.first_capacities`, with its
-    headroom), twice that where a light moves during the fit. Scenes without shadows are
-    returned as they are."""
+    headroom), twice that where a light moves during the fit. The soft pass's pairs, which
+    the host does not count, come from a render of each soft scene
+    (`reserve_shadow_capacities`). Scenes without shadows are returned as they are."""
     if scenes[0].shadows is None:
         return list(scenes)
     counted = [shadow_module.first_capacities(s, Capacities(1, 1)) for s in scenes]
     factor = 2 if moving else 1  # capacities are powers of two: so are their doubles
+    slots = max([c.shadow_slots for c in counted]
+                + [reserve_shadow_capacities(s, float(factor)).shadows.slots
+                   for s in scenes if s.raster.mode == "soft"])
     return _with_shadow_capacities(scenes, factor * max(c.shadow_pairs for c in counted),
-                                   factor * max(c.shadow_wide for c in counted),
-                                   max(c.shadow_slots for c in counted))
+                                   factor * max(c.shadow_wide for c in counted), slots)
 
 
 def unify_shadow_capacities(problems: Sequence[Problem]) -> list:

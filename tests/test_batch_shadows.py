@@ -187,3 +187,31 @@ def test_problems_built_alone_get_one_set_of_shadow_capacities():
         assert (s.pairs, s.wide, s.slots) == (16384, 64, 2)
     plain = Problem(scenes=(_SceneStub(None),), views=(), layout=None)
     assert unify_shadow_capacities([plain, plain])[0] is plain
+
+
+
+@pytest.mark.slow  # a soft render with shadows, sized twice: ~20 s cold
+def test_soft_scenes_get_the_soft_pairs_they_need(tmp_path):
+    """The host counts the binning's pairs, not the soft pass's (point, triangle) pairs: a
+    batch of soft-shadow scenes gets those from a render (the first guess is too few here),
+    so that its shading, traced with them, has room."""
+    import equinox as eqx
+
+    from diffphong import canonicalize, load_scene, pad_scene, render_with_capacities
+    from diffphong.render import counted_capacities
+    from diffphong.shadow_binning import DEFAULT_SLOTS
+    from fitting.batch_prepare import common_shadow_capacities
+
+    meshes = {"ball1.obj": icosphere(1, 0.55),
+              "floor.obj": transformed(grid_plane(4.0, 2), rotation([1, 0, 0], -90),
+                                       (0.0, -0.7, 0.0))}
+    d = _scene(*CASES[2])
+    d["raster"] = {"mode": "soft"}
+    d["shadows"] = {"width": 1e-3}
+    scene = canonicalize(pad_scene(load_scene(write_scene(tmp_path, d, meshes))))
+    sized = common_shadow_capacities([scene], False)[0]
+    caps = counted_capacities(sized)._replace(
+        shadow_pairs=sized.shadows.pairs, shadow_wide=sized.shadows.wide,
+        shadow_slots=sized.shadows.slots)
+    _, stats = eqx.filter_jit(render_with_capacities)(sized, caps)
+    assert DEFAULT_SLOTS < int(stats.shadow_slots_needed) <= sized.shadows.slots
