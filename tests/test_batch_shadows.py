@@ -7,6 +7,8 @@ drawn pixels, the groups and, with a light free, the geometry are padded):
   recovers what `fitting.fit` recovers on each problem alone, and the truth;
 - slow: the prepared batch's residuals at the truth are those of the renderer's shadowed
   image (zero), and they are not without the visibility;
+- slow: a batch of soft-shadow scenes gets the soft pass's (point, triangle) pairs from a
+  render (the host does not count them);
 - fast (no compilation): padded views keep their visibility (padded with 1) and geometry
   (padded with zero-area faces); problems built one by one get one set of static shadow
   capacities (else they do not stack); a view without shadows is padded as before (no
