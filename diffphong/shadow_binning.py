@@ -365,11 +365,12 @@ def by_work(counts: Array):
     return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
 
 
-def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
+def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None):
     """What both loops need: the bins, each point's direction q and distance d from the
     light, its tile's start, the distance within which a triangle may shade it, which points
-    are tested at all, and each point's count of candidates: its tile's triangles nearer
-    than that distance (`nearer`), for the loops test no others."""
+    are tested at all, each point's count of candidates: its tile's triangles nearer than
+    that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
+    for the loops test no others; and its tile."""
     capacity, wide_capacity = caps
     bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
     q = points - light_position
@@ -378,8 +379,9 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft):
     limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
     first = bins.start[tile]
     valid = valid & (d > 2 * bias)
-    counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0), limit, capacity)
-    return bins, q, d, first, limit, valid, counts
+    counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0),
+                    limit if upto is None else upto(d, limit), capacity)
+    return bins, q, d, first, limit, valid, counts, tile
 
 
 def nearer(bins, first, counts, limit, capacity):

@@ -22,8 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, bin_faces,
-                             by_work, distance_bounds, grid_for, nearer, point_tiles,
-                             points_setup, soft_margin)
+                             by_work, distance_bounds, nearer, points_setup, soft_margin)
 
 #: kept pairs per step of the differentiable pass (`kept_visibility`)
 BLOCK = 1 << 15
@@ -98,10 +97,12 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     pair_point, pair_face, total, d, needs = search(
         *(sg(a) for a in (points, light_position, tri, bias, width)), valid, caps, slots)
     # the exact test, without gradients, leaves the differentiable pass the kept pairs only
-    pair_point, pair_face, kept = _blocks(
+    keep, padded_point, padded_face = _blocks(
         lambda p, occ, dist, take: _block_terms(p, light_position, occ, width, bias, dist,
                                                 take) > 0,
         *(sg(a) for a in (points, tri, d)), pair_point, pair_face, total, jnp.bool_(False))
+    pair_point, pair_face, kept = _compacted(keep, padded_point, padded_face,
+                                             pair_point.shape[0], points.shape[0])
     vis = kept_visibility(points, light_position, tri, width, sg(bias), d, pair_point,
                           pair_face, kept)
     return vis, needs + (total,)
@@ -158,15 +159,14 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     capacity = caps[0]
     num_points = s_points.shape[0]
     margin = soft_margin(s_width)
-    bins, q_all, d, first, limit, valid, _ = points_setup(
-        s_points, valid, s_light, s_tri, s_bias, margin, caps, True)
     # far triangles (below NEAR_SPLIT d) from the bins of the full margin, near ones from
     # those of the sharpened margin: each triangle from one of them
+    split_of = lambda d, limit: jnp.minimum(NEAR_SPLIT * d, limit)  # noqa: E731
+    bins, q_all, d, first, limit, valid, far_count, tile = points_setup(
+        s_points, valid, s_light, s_tri, s_bias, margin, caps, True, upto=split_of)
+    split = split_of(d, limit)
     sharp_bins = bin_faces(s_tri - s_light, margin * (1.0 - NEAR_SPLIT) / NEAR_SPLIT,
                            capacity, caps[1], True)
-    tile = point_tiles(q_all, grid_for(s_tri.shape[0], True))
-    split = jnp.minimum(NEAR_SPLIT * d, limit)
-    far_count = nearer(bins, first, jnp.where(valid, bins.count[tile], 0), split, capacity)
     sharp_first = sharp_bins.start[tile]
     in_tile = jnp.where(valid, sharp_bins.count[tile], 0)
     skip = nearer(sharp_bins, sharp_first, in_tile, split, capacity)
@@ -266,8 +266,8 @@ def _block_terms(points, light, occ, width, bias, d, take):
 def _blocks(fn, points, tri, d, pair_point, pair_face, total, empty):
     """`fn(points, corners, distances, take)` over the list's pairs, BLOCK at a time: a scan
     over the blocks that computes only those before `total` (a `cond`; `empty` fills the
-    others). With `empty` False, `fn` says which pairs to keep, and the kept ones come back
-    compacted to the front of a list as long, with their count."""
+    others). Returns its values over the list padded to whole blocks, and the padded
+    pair_point (N past the end) and pair_face."""
     n = points.shape[0]
     size = pair_point.shape[0]
     block = min(BLOCK, size)
@@ -291,13 +291,16 @@ def _blocks(fn, points, tri, d, pair_point, pair_face, total, empty):
                                   lambda _: jnp.full(block, empty), None)
 
     _, out = jax.lax.scan(step, None, xs)
-    out = out.reshape(-1)
-    if out.dtype != jnp.bool_:
-        return out, padded
-    at = jnp.where(out, jnp.cumsum(out, dtype=jnp.int32) - 1, blocks * block)
-    kept = jnp.sum(out, dtype=jnp.int32)
-    return (jnp.full(size, n, jnp.int32).at[at].set(padded, mode="drop"),
-            jnp.zeros(size, jnp.int32).at[at].set(k, mode="drop"), kept)
+    return out.reshape(-1), padded, k
+
+
+def _compacted(keep, pair_point, pair_face, size, n):
+    """The pairs where `keep`, moved to the front of a list of `size` (pair_point N and
+    pair_face 0 past the end), and their count."""
+    at = jnp.where(keep, jnp.cumsum(keep, dtype=jnp.int32) - 1, keep.shape[0])
+    return (jnp.full(size, n, jnp.int32).at[at].set(pair_point, mode="drop"),
+            jnp.zeros(size, jnp.int32).at[at].set(pair_face, mode="drop"),
+            jnp.sum(keep, dtype=jnp.int32))
 
 
 def kept_visibility(points, light, tri, width, bias, d, pair_point, pair_face, total):
@@ -308,7 +311,7 @@ def kept_visibility(points, light, tri, width, bias, d, pair_point, pair_face, t
     which is the product without its underflow: a triangle of D = 1 in floating point
     leaves the others' gradients. The pairs are taken BLOCK at a time (`_blocks`), each
     rematerialized in the backward pass."""
-    terms, padded = _blocks(
+    terms, padded, _ = _blocks(
         lambda p, occ, dist, take: _block_terms(p, light, occ, width, bias, dist, take),
         points, tri, d, pair_point, pair_face, total, jnp.zeros((), points.dtype))
     n = points.shape[0]
