@@ -109,25 +109,56 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
 
 
 def cone_table(s_tri, s_light):
-    """Per triangle, seen from the light, what the search's pre-test needs (F, 6): the unit
+    """Per triangle, seen from the light, what the search's pre-tests need (F, 10): the unit
     direction of its corners' mean, the cosine of the angle from it to the farthest corner
     (-2 for a triangle reaching 90 degrees or more, whose spherical triangle may leave the
-    cap: it always passes), and bounds on the distance from the light of its points (the
-    binning's lower bound, the farthest corner)."""
+    cap: it always passes), bounds on the distance from the light of its points (the
+    binning's lower bound, the farthest corner), and its plane: the unit normal (0 for no
+    area) and the plane's distance from the light along it."""
     t = s_tri - s_light  # (F, 3, 3)
     length = jnp.linalg.norm(t, axis=-1)
     unit = t / jnp.maximum(length, 1e-30)[..., None]
     centre = jnp.sum(unit, 1)
     centre = centre / jnp.maximum(jnp.linalg.norm(centre, axis=-1, keepdims=True), 1e-30)
     cos_r = jnp.min(jnp.sum(unit * centre[:, None], -1), 1)
+    normal = jnp.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    area = jnp.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = jnp.where(area > 0, normal / jnp.where(area > 0, area, 1.0), 0.0)
     return jnp.concatenate([centre, jnp.where(cos_r < 1e-3, -2.0, cos_r)[:, None],
-                            distance_bounds(t)[:, None], jnp.max(length, 1)[:, None]], 1)
+                            distance_bounds(t)[:, None], jnp.max(length, 1)[:, None], normal,
+                            jnp.sum(normal * t[:, 0], -1, keepdims=True)], 1)
+
+
+def plane_pretest(row, q, dist, cos_a, sin_a, bias):
+    """Whether a triangle's plane (row[6:10] of `cone_table`) meets, farther than `bias` from
+    the point P (at q from the light, distance `dist`), the cone of half-angle a around P's
+    direction to the light: the point of the triangle seen nearest to P's direction, where a
+    pair counts, is in that cone (its angle seen from P has a tangent of at most s_j c_j, the
+    coverage's chord margin) and farther than the bias from P (the window). A receiver's own
+    face and its neighbours, whose planes pass through or next to P, fail it. Keeps more
+    than the exact test: the plane, not the triangle; slack on every rounding."""
+    normal, offset = row[6:9], row[9]
+    nq = _dot(normal, q)
+    h = nq - offset  # P's signed distance from the plane
+    cu = -nq / jnp.maximum(dist, 1e-30)  # the normal's cosine with P's direction to the light
+    su = jnp.sqrt(jnp.maximum(1.0 - cu * cu, 0.0))
+    # over the cone's rays e, n.e ranges over [cos(psi + a), cos(psi - a)]; a ray meets the
+    # plane at r = -h / n.e, and r > bias asks 0 < -sign(h) n.e < |h| / bias
+    lo, hi = cu * cos_a - su * sin_a, cu * cos_a + su * sin_a
+    up = h >= 0
+    y_lo, y_hi = jnp.where(up, -hi, lo), jnp.where(up, -lo, hi)
+    eps = jnp.finfo(q[0].dtype).eps
+    rounding = 16.0 * eps * (dist + jnp.abs(offset))
+    return (y_hi >= -PLANE_SLACK) & \
+        (y_lo * bias <= (jnp.abs(h) + rounding) * (1.0 + PLANE_SLACK) + PLANE_SLACK * bias)
 
 
 #: the pre-test's slack: relative on the window and the sharpening, absolute on the cosine
 #: (float32 rounds a cosine near 1 to 6e-8), so that it never drops a pair the exact test keeps
 PRE_SLACK = 1e-4
 COS_SLACK = 1e-5
+#: the plane pre-test's slack (on cosines and on the crossing's distance over the bias)
+PLANE_SLACK = 1e-3
 
 
 def _ranks(take):
@@ -179,6 +210,9 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0))
     table = cone_table(s_tri, s_light)
     half_chord = 0.5 * jnp.sqrt(s_width * COVERAGE_LOGIT)  # of the margin where s = 1
+    tan_a = 2.0 * half_chord * (1.0 + PLANE_SLACK)  # the cone seen from a point
+    cos_a = 1.0 / jnp.sqrt(1.0 + tan_a * tan_a)
+    sin_a = tan_a * cos_a
     far_big, sharp_big = jnp.sum(bins.big_used), jnp.sum(sharp_bins.big_used)
     big_face = jnp.concatenate([bins.big_face, sharp_bins.big_face])
     big_bound = jnp.concatenate([bins.big_bound, sharp_bins.big_bound])
@@ -203,7 +237,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
                     pair_face.at[at].set(face, mode="drop"), total + taken)
 
         def keep(face, live, state):  # appends the lanes whose triangle passes
-            row = [table[face, i] for i in range(6)]
+            row = [table[face, i] for i in range(10)]
             near_t, far_t = row[4] * (1.0 - PRE_SLACK), row[5] * (1.0 + PRE_SLACK)
             inside = live & (far_t > t_lo) & (near_t < t_hi)
             # the sharpening is at least that of the nearest point's distance
@@ -213,6 +247,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
             sin_r = jnp.sqrt(jnp.maximum(1.0 - cos_r * cos_r, 0.0))
             reach = cos_r * (1.0 - 2.0 * x * x) - sin_r * 2.0 * x * jnp.sqrt(1.0 - x * x)
             take = inside & (_dot(row[:3], qh) >= reach - COS_SLACK)  # cos(r + margin)
+            take = take & plane_pretest(row, q, dist, cos_a, sin_a, s_bias)
             return append(face, take, state)
 
         def one(carry):  # the j-th of the tile's triangles nearer than the point: the far

@@ -292,3 +292,112 @@ def test_float32_fine_sphere_does_not_shadow_its_lit_cap():
         (1 << 21, 1 << 14), 1 << 20))(f32(points), f32(light), f32(vertices))
     assert int(needs[0]) <= 1 << 21 and int(needs[1]) <= 1 << 14 and int(needs[2]) <= 1 << 20
     np.testing.assert_array_equal(np.asarray(vis)[lit], 1.0)
+
+
+def _terminator(subdivisions, seed):
+    """A coarse sphere's terminator, where a receiver shadows itself: points on the faces
+    that barely face the light (0 <= N.L < 0.08), many of them a few biases from an edge,
+    whose neighbours across it are seen from the point at the angles where their coverage
+    falls through 1e-4 (the plane pre-test's cone and its distance past the bias)."""
+    from data_synth.meshes import icosphere
+
+    vertices, faces = icosphere(subdivisions)
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int32)
+    tri = vertices[faces]
+    centre = tri.mean(1)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    to_light = LIGHT - centre
+    facing = np.sum(normal * to_light, -1) / np.linalg.norm(to_light, axis=-1)
+    rim = np.flatnonzero((facing >= 0) & (facing < 0.08))
+    rng = np.random.default_rng(seed)
+    which = rim[rng.integers(0, len(rim), 3000)]
+    bary = rng.dirichlet(np.ones(3), 3000)
+    # half of them within 1e-4 to 1e-1 of an edge, in barycentric units
+    near_edge = np.arange(3000) < 1500
+    k = rng.integers(0, 3, 3000)
+    small = 10.0 ** rng.uniform(-4, -1, 3000)
+    bary[near_edge, k[near_edge]] = small[near_edge]
+    bary /= bary.sum(1, keepdims=True)
+    points = np.einsum("nk,nkc->nc", bary, tri[which])
+    return points, np.ones(len(points), bool), vertices, faces
+
+
+@pytest.mark.parametrize("subdivisions, seed, width, dtype", [(2, 0, 1e-4, "float64"),
+                                                              (3, 1, 1e-3, "float32"),
+                                                              (2, 2, 1e-5, "float64")])
+def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtype):
+    """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
+    that the formula keeps: the receiver's neighbours, whose planes pass next to the point,
+    are the pairs that the plane pre-test decides (float32: above 1.2e-4, as above)."""
+    from diffphong.soft_shadows import search
+
+    points, valid, vertices, faces = _terminator(subdivisions, seed)
+    cast = lambda a: jnp.asarray(a, dtype)
+    bias = 1e-4 * 2 * np.sqrt(3)  # the default rule: 1e-4 of the bounding box's diagonal
+    cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
+                            jnp.asarray(faces), bias, width)
+    caps, slots = (1 << 20, 256), 1 << 17
+    pair_point, pair_face, total, _, needs = jax.jit(
+        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
+        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width))
+    total = int(total)
+    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
+    found = np.zeros(cover.shape, bool)
+    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
+    must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
+    assert must.sum() > 300, must.sum()  # the terminator shadows itself
+    assert not np.any(must & ~found), np.argwhere(must & ~found)[:5]
+
+
+def _edge_on(seed, width):
+    """Points on a floor, each with a sliver in a plane that passes within half a bias of
+    it at an angle gamma to its direction to the light, up to 1.3 times the angle where the
+    coverage falls through 1e-4 (seen from the point, the sliver lies at gamma from the
+    light): the plane pre-test's cone decides these pairs by its half-angle and its sides."""
+    rng = np.random.default_rng(seed)
+    n = 300
+    floor = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 3], [-4, 0, 4]], np.float64)
+    points = np.stack([rng.uniform(-2, 2, n), np.zeros(n), rng.uniform(-2, 2, n)], -1)
+    u = LIGHT - points
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    side = np.cross(u, rng.normal(size=(n, 3)))
+    side /= np.linalg.norm(side, axis=-1, keepdims=True)
+    across = np.cross(u, side)
+    alpha = np.arctan(np.sqrt(width * np.log(1e4 - 1)))
+    gamma = rng.uniform(0, 1.3, (n, 1)) * alpha
+    along = np.cos(gamma) * u + np.sin(gamma) * side
+    normal = np.cross(along, across)
+    base = points + rng.uniform(-0.5, 0.5, (n, 1)) * BIAS * normal
+    r0, r1 = rng.uniform(0.02, 0.3, (n, 1)), rng.uniform(0.3, 0.8, (n, 1))
+    half = rng.uniform(0.01, 0.05, (n, 1))
+    corners = np.stack([base + r0 * along, base + r1 * along - half * across,
+                        base + r1 * along + half * across], 1)
+    vertices = np.concatenate([floor, corners.reshape(-1, 3)])
+    faces = np.concatenate([[[0, 2, 1], [0, 3, 2]], 4 + np.arange(3 * n).reshape(n, 3)])
+    return points, np.ones(n, bool), vertices, faces.astype(np.int32)
+
+
+@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float64"),
+                                                (2, 1e-4, "float32")])
+def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
+    """Slivers seen nearly edge-on from the points they shade, at angles on both sides of
+    the coverage's cut: the search keeps every pair the formula keeps."""
+    from diffphong.soft_shadows import search
+
+    points, valid, vertices, faces = _edge_on(seed, width)
+    cast = lambda a: jnp.asarray(a, dtype)
+    cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
+                            jnp.asarray(faces), BIAS, width)
+    caps, slots = (1 << 20, 1024), 1 << 16
+    pair_point, pair_face, total, _, needs = jax.jit(
+        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
+        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(BIAS), cast(width))
+    total = int(total)
+    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
+    found = np.zeros(cover.shape, bool)
+    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
+    must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
+    own = must[np.arange(len(points)), 2 + np.arange(len(points))]
+    assert own.sum() > 100, own.sum()  # most slivers shade their own point
+    assert not np.any(must & ~found), np.argwhere(must & ~found)[:5]
