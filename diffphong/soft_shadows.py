@@ -26,6 +26,9 @@ from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _un
 
 #: kept pairs per step of the differentiable pass (`kept_visibility`)
 BLOCK = 1 << 15
+#: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
+#: `slots` (the exact test keeps a third of the listed pairs of a ball on the ground)
+KEPT_RATIO = 2
 #: triangles at least NEAR_SPLIT times a point's distance from the light (all their points
 #: are) shade it with a sharpening of at least NEAR_SPLIT / (1 - NEAR_SPLIT) = 4, so they are
 #: found in a second binning whose margin is a quarter of the first's
@@ -96,16 +99,17 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     sg = jax.lax.stop_gradient
     pair_point, pair_face, total, d, needs = search(
         *(sg(a) for a in (points, light_position, tri, bias, width)), valid, caps, slots)
-    # the exact test, without gradients, leaves the differentiable pass the kept pairs only
-    keep, padded_point, padded_face = _blocks(
-        lambda p, occ, dist, take: _block_terms(p, light_position, occ, width, bias, dist,
-                                                take) > 0,
-        *(sg(a) for a in (points, tri, d)), pair_point, pair_face, total, jnp.bool_(False))
-    pair_point, pair_face, kept = _compacted(keep, padded_point, padded_face,
-                                             pair_point.shape[0], points.shape[0])
+    # the exact test, without gradients, leaves the differentiable pass the kept pairs only,
+    # in a list of slots / KEPT_RATIO (more is an overflow of `slots`, reported as needing
+    # KEPT_RATIO times the kept pairs)
+    keep = _exact_keep(*(sg(a) for a in (points, light_position, tri, width, bias, d)),
+                       pair_point, pair_face, total)
+    kept_size = max(1, slots // KEPT_RATIO)
+    pair_point, pair_face, kept = _compacted(keep, pair_point, pair_face, kept_size,
+                                             points.shape[0])
     vis = kept_visibility(points, light_position, tri, width, sg(bias), d, pair_point,
                           pair_face, kept)
-    return vis, needs + (total,)
+    return vis, needs + (jnp.maximum(total, KEPT_RATIO * kept),)
 
 
 def cone_table(s_tri, s_light):
@@ -298,41 +302,44 @@ def _block_terms(points, light, occ, width, bias, d, take):
     return jnp.where(take, jax.nn.softplus(logit / width), 0.0)
 
 
-def _blocks(fn, points, tri, d, pair_point, pair_face, total, empty):
-    """`fn(points, corners, distances, take)` over the list's pairs, BLOCK at a time: a scan
-    over the blocks that computes only those before `total` (a `cond`; `empty` fills the
-    others). Returns its values over the list padded to whole blocks, and the padded
-    pair_point (N past the end) and pair_face."""
-    n = points.shape[0]
+def _padded(pair_point, pair_face, n):
+    """The list padded to whole blocks (pair_point N, pair_face 0 past its end), as (blocks,
+    block) arrays, and each block's first index."""
     size = pair_point.shape[0]
     block = min(BLOCK, size)
     blocks = -(-size // block)
     pad = blocks * block - size
-    padded = jnp.pad(pair_point, (0, pad), constant_values=n)
-    row = jnp.minimum(padded, n - 1)
-    k = jnp.pad(pair_face, (0, pad))
-    # gathered outside the scan, so that its steps' cotangents are slices, not whole arrays
-    xs = (points[row].reshape(blocks, block, 3), tri[k].reshape(blocks, block, 3, 3),
-          d[row].reshape(blocks, block), jnp.arange(blocks) * block)
+    return (jnp.pad(pair_point, (0, pad), constant_values=n).reshape(blocks, block),
+            jnp.pad(pair_face, (0, pad)).reshape(blocks, block), jnp.arange(blocks) * block)
 
-    @jax.checkpoint
+
+def _exact_keep(points, light, tri, width, bias, d, pair_point, pair_face, total):
+    """Whether each listed pair has a coverage above 1e-4 (the exact test, no gradients):
+    BLOCK pairs a step, each step gathering its own points and corners (no copy of the
+    list's), those past `total` skipped."""
+    n = points.shape[0]
+    rows, faces, starts = _padded(pair_point, pair_face, n)
+    block = rows.shape[1]
+
     def step(_, x):
-        p, occ, dist, start = x
+        row, face, start = x
 
         def active(_):
-            return fn(p, occ, dist, start + jnp.arange(block) < total)
+            at = jnp.minimum(row, n - 1)
+            return _block_terms(points[at], light, tri[face], width, bias, d[at],
+                                start + jnp.arange(block) < total) > 0
 
-        return None, jax.lax.cond(start < total, active,
-                                  lambda _: jnp.full(block, empty), None)
+        return None, jax.lax.cond(start < total, active, lambda _: jnp.zeros(block, bool),
+                                  None)
 
-    _, out = jax.lax.scan(step, None, xs)
-    return out.reshape(-1), padded, k
+    _, keep = jax.lax.scan(step, None, (rows, faces, starts))
+    return keep.reshape(-1)[:pair_point.shape[0]]
 
 
 def _compacted(keep, pair_point, pair_face, size, n):
     """The pairs where `keep`, moved to the front of a list of `size` (pair_point N and
-    pair_face 0 past the end), and their count."""
-    at = jnp.where(keep, jnp.cumsum(keep, dtype=jnp.int32) - 1, keep.shape[0])
+    pair_face 0 past the end; those past it are dropped), and their count."""
+    at = jnp.where(keep, jnp.cumsum(keep, dtype=jnp.int32) - 1, size)
     return (jnp.full(size, n, jnp.int32).at[at].set(pair_point, mode="drop"),
             jnp.zeros(size, jnp.int32).at[at].set(pair_face, mode="drop"),
             jnp.sum(keep, dtype=jnp.int32))
@@ -344,10 +351,26 @@ def kept_visibility(points, light, tri, width, bias, d, pair_point, pair_face, t
     the light, the triangles' corners tri (F, 3, 3) and the width. Computed as
     `exp(-sum_j softplus(x_j))`, x_j the logit of D_j (1 - sigmoid(x) = exp(-softplus(x))),
     which is the product without its underflow: a triangle of D = 1 in floating point
-    leaves the others' gradients. The pairs are taken BLOCK at a time (`_blocks`), each
-    rematerialized in the backward pass."""
-    terms, padded, _ = _blocks(
-        lambda p, occ, dist, take: _block_terms(p, light, occ, width, bias, dist, take),
-        points, tri, d, pair_point, pair_face, total, jnp.zeros((), points.dtype))
+    leaves the others' gradients. The pairs are taken BLOCK at a time, those past `total`
+    skipped, each block rematerialized in the backward pass; their points and corners are
+    gathered before the scan, so that a step's cotangents are slices, not whole arrays."""
     n = points.shape[0]
-    return jnp.exp(-jax.ops.segment_sum(terms, padded, n + 1)[:n])
+    rows, faces, starts = _padded(pair_point, pair_face, n)
+    blocks, block = rows.shape
+    at, k = jnp.minimum(rows, n - 1).reshape(-1), faces.reshape(-1)
+    xs = (points[at].reshape(blocks, block, 3), tri[k].reshape(blocks, block, 3, 3),
+          d[at].reshape(blocks, block), starts)
+
+    @jax.checkpoint
+    def step(_, x):
+        p, occ, dist, start = x
+
+        def active(_):
+            return _block_terms(p, light, occ, width, bias, dist,
+                                start + jnp.arange(block) < total)
+
+        return None, jax.lax.cond(start < total, active,
+                                  lambda _: jnp.zeros(block, points.dtype), None)
+
+    _, terms = jax.lax.scan(step, None, xs)
+    return jnp.exp(-jax.ops.segment_sum(terms.reshape(-1), rows.reshape(-1), n + 1)[:n])
