@@ -241,7 +241,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
                     pair_face.at[at].set(face, mode="drop"), total + taken)
 
         def keep(face, live, state):  # appends the lanes whose triangle passes
-            row = [table[face, i] for i in range(10)]
+            row = list(table[face].T)
             near_t, far_t = row[4] * (1.0 - PRE_SLACK), row[5] * (1.0 + PRE_SLACK)
             inside = live & (far_t > t_lo) & (near_t < t_hi)
             # the sharpening is at least that of the nearest point's distance
@@ -261,14 +261,18 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
             return j + 1, keep(faces[slot], j < cnt, state)
 
         def one_big(carry):  # the big triangles, which every point tests: exactly, for
-            i, state = carry  # their cones (a ground plane's) would pass them all
-            slot = jnp.where(i < far_big, i, BIG_SLOTS + i - far_big)
-            sharp = slot >= BIG_SLOTS
-            lo, hi = jnp.where(sharp, cut, 0.0), jnp.where(sharp, near, cut)
+            i, state = carry  # their cones (a ground plane's) would pass them all; only
+            slot = jnp.where(i < far_big, i, BIG_SLOTS + i - far_big)  # where some lane
+            sharp = slot >= BIG_SLOTS  # passes the plane pre-test (a ground plane: the
+            lo, hi = jnp.where(sharp, cut, 0.0), jnp.where(sharp, near, cut)  # grazing ones)
             face = jnp.broadcast_to(big_face[slot], ids.shape)
-            take = _block_terms(s_points[ids], s_light, s_tri[face], s_width, s_bias, dist,
-                                ok_point & (big_bound[slot] >= lo) & (big_bound[slot] < hi))
-            return i + 1, append(face, take > 0, state)
+            live = ok_point & (big_bound[slot] >= lo) & (big_bound[slot] < hi) & \
+                plane_pretest(list(table[big_face[slot]]), q, dist, cos_a, sin_a, s_bias)
+            take = jax.lax.cond(
+                jnp.any(live), lambda _: _block_terms(s_points[ids], s_light, s_tri[face],
+                                                      s_width, s_bias, dist, live) > 0,
+                lambda _: jnp.zeros(live.shape, bool), None)
+            return i + 1, append(face, take, state)
 
         _, state = jax.lax.while_loop(lambda s: s[0] < far_big + sharp_big, one_big,
                                       (jnp.int32(0), state))
