@@ -38,6 +38,10 @@ GRID = 96
 #: the tiles per side for meshes of up to 32,768 faces (98,304 tiles, 17 bits: the key still
 #: fits), whose shadow rays test a quarter fewer triangles than at 96
 FINE_GRID = 128
+#: the tiles per side of the soft binning of the full margin, whose boxes are wide already:
+#: coarser tiles sort a third of the pairs of GRID's, for half again as many tests of
+#: the far occluders (a ball on the ground: its sort was the soft search's largest cost)
+SOFT_GRID = 48
 #: levels of the distance bounds that order each tile's triangles
 BOUND_LEVELS = (1 << 15) - 1
 #: the frusta of the cube faces are widened by this much (face units), and every box too, so
@@ -63,8 +67,11 @@ BIG_SLOTS = 8
 
 def grid_for(num_faces: int, soft: bool) -> int:
     """The tiles per cube-face side for the shadow rays of a (padded) mesh of `num_faces`
-    faces: finer for hard shadows where the sort key allows (soft boxes are wide already)."""
-    return FINE_GRID if num_faces <= 1 << 15 and not soft else GRID
+    faces: finer for hard shadows where the sort key allows; SOFT_GRID for the soft
+    binning of the full margin (the soft search bins its near occluders at GRID)."""
+    if soft:
+        return SOFT_GRID
+    return FINE_GRID if num_faces <= 1 << 15 else GRID
 
 
 def default_bias(vertices: np.ndarray) -> float:
@@ -284,8 +291,9 @@ class Bins(eqx.Module):
 
 
 def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
-              soft: bool) -> Bins:
-    """Sorted (tile, triangle) pairs of the triangles (corners `dirs` from the light)."""
+              soft: bool, grid: int | None = None) -> Bins:
+    """Sorted (tile, triangle) pairs of the triangles (corners `dirs` from the light), in
+    tiles of `grid` per cube-face side (default `grid_for`)."""
     num_faces = dirs.shape[0]
     # nearest first, by a bound rounded down to 1 / 2^16 of the largest (still a lower bound,
     # and ascending in rank): one sort of packed int32 keys, not an argsort of floats
@@ -295,7 +303,7 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
                                num_faces - 1)
     dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
-    grid = grid_for(num_faces, soft)
+    grid = grid or grid_for(num_faces, soft)
     cube, box, fast = _fast_boxes(dirs, margin, jnp, grid, soft)
     wide_needed = jnp.sum(~fast)
     (wide,) = jnp.nonzero(~fast, size=wide_capacity, fill_value=0)

@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, bin_faces,
-                             by_work, distance_bounds, nearer, points_setup, soft_margin)
+from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, GRID, _cross, _dot, _unit,
+                             bin_faces, by_work, distance_bounds, nearer, point_tiles,
+                             points_setup, soft_margin)
 
 #: kept pairs per step of the differentiable pass (`kept_visibility`)
 BLOCK = 1 << 15
@@ -201,7 +202,8 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
         s_points, valid, s_light, s_tri, s_bias, margin, caps, True, upto=split_of)
     split = split_of(d, limit)
     sharp_bins = bin_faces(s_tri - s_light, margin * (1.0 - NEAR_SPLIT) / NEAR_SPLIT,
-                           capacity, caps[1], True)
+                           capacity, caps[1], True, GRID)
+    tile = point_tiles(q_all, GRID)  # its tiles are finer than the first binning's
     sharp_first = sharp_bins.start[tile]
     in_tile = jnp.where(valid, sharp_bins.count[tile], 0)
     skip = nearer(sharp_bins, sharp_first, in_tile, split, capacity)
