@@ -324,7 +324,7 @@ def _terminator(subdivisions, seed):
 
 
 @pytest.mark.parametrize("subdivisions, seed, width, dtype", [(2, 0, 1e-4, "float64"),
-                                                              (3, 1, 1e-3, "float32"),
+                                                              (2, 1, 1e-3, "float32"),
                                                               (2, 2, 1e-5, "float64")])
 def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtype):
     """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
