@@ -8,11 +8,14 @@ the ray's hit where the direction is inside the triangle), with the coverage
 sphere of directions around the light, from P's direction to the spherical triangle of j's
 corners, delta_j = +1 inside and -1 outside, and s_j = max(1, lam_j / (1 - lam_j)) measures an
 occluder nearer to P than to the light as seen from P. The same binning with a margin (s_j >= 1
-only shrinks it), and the distance bounds of the hard shadows, find the candidates; a cheap
-pre-test puts those that may have a coverage above 1e-4 into one list of `slots` (point,
-triangle) pairs for all points (more is an overflow, reported as the camera's binning
-reports one), where their coverage is computed exactly and differentiably, so gradients
-reach the light, the occluders' vertices and the receiver.
+only shrinks it), and the distance bounds of the hard shadows, find the candidates; cheap
+pre-tests (the window on the triangle's distances, its cone of directions widened by the
+margin, and its plane against the narrow cone seen from P toward the light, which a
+receiver's own neighbours fail) put those that may have a coverage above 1e-4 into one list
+of `slots` (point, triangle) pairs for all points (more is an overflow, reported as the
+camera's binning reports one). Their coverage is computed exactly, without gradients, to
+keep those above 1e-4 in a list of slots / KEPT_RATIO, where it is computed again,
+differentiably, so gradients reach the light, the occluders' vertices and the receiver.
 """
 
 from __future__ import annotations
