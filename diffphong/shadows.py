@@ -94,8 +94,6 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
     big = _big_hits(bins, points, valid, direction, d, limit, bias, table)
     # a point a big triangle shadows needs no tile test
     order, work, chunk_max = by_work(jnp.where(big, 0, counts))
-    binned = table[bins.face]  # the corners in the bins' order: one gather a test
-
 
     def one_chunk(c, hit):
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
@@ -109,8 +107,9 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
             j, acc, _ = state
             # every one of a point's first `cnt` triangles is near enough (`_nearer`)
             live = j < cnt
-            corners = binned[jnp.minimum(base + j, capacity - 1)]
-            acc = acc | (live & _segment_hits(origin, dirn, bias, hi, list(corners.T)))
+            face = bins.face[jnp.minimum(base + j, capacity - 1)]
+            acc = acc | (live & _segment_hits(origin, dirn, bias, hi,
+                                              [table[face, i] for i in range(9)]))
             return j + 1, acc, jnp.any(live & ~acc)
 
         # until every point of the chunk is shadowed or has no nearer triangle left
