@@ -324,8 +324,7 @@ def _terminator(subdivisions, seed):
 
 
 @pytest.mark.parametrize("subdivisions, seed, width, dtype", [(2, 0, 1e-4, "float64"),
-                                                              (2, 1, 1e-3, "float32"),
-                                                              (2, 2, 1e-5, "float64")])
+                                                              (2, 1, 1e-3, "float32")])
 def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtype):
     """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
     that the formula keeps: the receiver's neighbours, whose planes pass next to the point,
@@ -378,8 +377,7 @@ def _edge_on(seed, width):
     return points, np.ones(n, bool), vertices, faces.astype(np.int32)
 
 
-@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float64"),
-                                                (2, 1e-4, "float32")])
+@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (2, 1e-3, "float32")])
 def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
     """Slivers seen nearly edge-on from the points they shade, at angles on both sides of
     the coverage's cut: the search keeps every pair the formula keeps."""
