@@ -378,7 +378,7 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     light, its tile's start, the distance within which a triangle may shade it, which points
     are tested at all, each point's count of candidates: its tile's triangles nearer than
     that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
-    for the loops test no others; and its tile."""
+    for the loops test no others."""
     capacity, wide_capacity = caps
     bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
     q = points - light_position
@@ -389,7 +389,7 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     valid = valid & (d > 2 * bias)
     counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0),
                     limit if upto is None else upto(d, limit), capacity)
-    return bins, q, d, first, limit, valid, counts, tile
+    return bins, q, d, first, limit, valid, counts
 
 
 def nearer(bins, first, counts, limit, capacity):

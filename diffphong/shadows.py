@@ -87,7 +87,7 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
-    bins, q, d, first, limit, valid, counts, _ = points_setup(
+    bins, q, d, first, limit, valid, counts = points_setup(
         points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False)
     table = tri.reshape(-1, 9)
     direction = -q / jnp.where(d > 0, d, 1.0)[:, None]

@@ -201,18 +201,18 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     # far triangles (below NEAR_SPLIT d) from the bins of the full margin, near ones from
     # those of the sharpened margin: each triangle from one of them
     split_of = lambda d, limit: jnp.minimum(NEAR_SPLIT * d, limit)  # noqa: E731
-    bins, q_all, d, first, limit, valid, far_count, tile = points_setup(
+    bins, q_all, d, first, limit, valid, far_count = points_setup(
         s_points, valid, s_light, s_tri, s_bias, margin, caps, True, upto=split_of)
     split = split_of(d, limit)
     sharp_bins = bin_faces(s_tri - s_light, margin * (1.0 - NEAR_SPLIT) / NEAR_SPLIT,
                            capacity, caps[1], True, GRID)
-    tile = point_tiles(q_all, GRID)  # its tiles are finer than the first binning's
-    sharp_first = sharp_bins.start[tile]
-    in_tile = jnp.where(valid, sharp_bins.count[tile], 0)
+    sharp_tile = point_tiles(q_all, GRID)  # finer than the first binning's (SOFT_GRID)
+    sharp_first = sharp_bins.start[sharp_tile]
+    in_tile = jnp.where(valid, sharp_bins.count[sharp_tile], 0)
     skip = nearer(sharp_bins, sharp_first, in_tile, split, capacity)
-    sharp_first = sharp_first + skip
-    counts = far_count + nearer(sharp_bins, sharp_bins.start[tile], in_tile, limit,
+    counts = far_count + nearer(sharp_bins, sharp_first, in_tile, limit,
                                 capacity) - skip
+    sharp_first = sharp_first + skip  # each point's first near triangle
     faces = jnp.concatenate([bins.face, sharp_bins.face])
     # valid points first (those with no binned triangle still test the big ones): work is
     # one more than a valid point's count, and chunks with no valid point are skipped
@@ -265,11 +265,14 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
                              capacity + jnp.minimum(sharp_base + j, capacity - 1))
             return j + 1, keep(faces[slot], j < cnt, state)
 
-        def one_big(carry):  # the big triangles, which every point tests: exactly, for
-            i, state = carry  # their cones (a ground plane's) would pass them all; only
-            slot = jnp.where(i < far_big, i, BIG_SLOTS + i - far_big)  # where some lane
-            sharp = slot >= BIG_SLOTS  # passes the plane pre-test (a ground plane: the
-            lo, hi = jnp.where(sharp, cut, 0.0), jnp.where(sharp, near, cut)  # grazing ones)
+        # the big triangles, which every point tests: exactly, for their cones (a ground
+        # plane's) would pass them all, and only in a chunk where some point passes the
+        # plane pre-test (for a ground plane, points seen grazing it)
+        def one_big(carry):
+            i, state = carry
+            slot = jnp.where(i < far_big, i, BIG_SLOTS + i - far_big)
+            sharp = slot >= BIG_SLOTS
+            lo, hi = jnp.where(sharp, cut, 0.0), jnp.where(sharp, near, cut)
             face = jnp.broadcast_to(big_face[slot], ids.shape)
             live = ok_point & (big_bound[slot] >= lo) & (big_bound[slot] < hi) & \
                 plane_pretest(list(table[big_face[slot]]), q, dist, cos_a, sin_a, s_bias)

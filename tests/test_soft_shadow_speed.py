@@ -241,30 +241,35 @@ def _clutter(seed):
     return points, np.ones(len(points), bool), vertices, faces.astype(np.int32)
 
 
-@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float32"),
-                                                (2, 1e-5, "float32")])
-def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
-    """The search's cheap pre-test (window and widened cone) drops no pair of coverage
-    above 1e-4 (float64 formula; in float32, none above 1.2e-4, off the cut's rounding)."""
+def _search_against_formula(points, valid, vertices, faces, bias, width, dtype, caps, slots):
+    """The pairs the formula keeps (coverage above 1e-4 in float64; in float32 above 1.2e-4,
+    off the cut's rounding), (N, F), and those of them the search missed; the search must
+    fit its capacities."""
     from diffphong.soft_shadows import search
 
-    points, valid, vertices, faces = _clutter(seed)
     cast = lambda a: jnp.asarray(a, dtype)
     cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
-                            jnp.asarray(faces), BIAS, width)
-    tri = cast(vertices)[jnp.asarray(faces)]
-    slots = 1 << 15
-    caps = (1 << 20, 256)
+                            jnp.asarray(faces), bias, width)
     pair_point, pair_face, total, _, needs = jax.jit(
         lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
-        cast(points), cast(LIGHT), tri, cast(BIAS), cast(width))
+        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width))
     total = int(total)
     assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
     found = np.zeros(cover.shape, bool)
     found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
     must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
+    return must, must & ~found
+
+
+@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float32"),
+                                                (2, 1e-5, "float32")])
+def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
+    """The search's cheap pre-tests drop no pair of coverage above 1e-4 (float64 formula;
+    in float32, none above 1.2e-4, off the cut's rounding)."""
+    must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype,
+                                           (1 << 20, 256), 1 << 15)
     assert must.sum() > 200  # the scene has shadows to find
-    assert not np.any(must & ~found), np.argwhere(must & ~found)[:5]
+    assert not np.any(missed), np.argwhere(missed)[:5]
 
 
 def test_float32_fine_sphere_does_not_shadow_its_lit_cap():
@@ -329,24 +334,11 @@ def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtyp
     """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
     that the formula keeps: the receiver's neighbours, whose planes pass next to the point,
     are the pairs that the plane pre-test decides (float32: above 1.2e-4, as above)."""
-    from diffphong.soft_shadows import search
-
-    points, valid, vertices, faces = _terminator(subdivisions, seed)
-    cast = lambda a: jnp.asarray(a, dtype)
     bias = 1e-4 * 2 * np.sqrt(3)  # the default rule: 1e-4 of the bounding box's diagonal
-    cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
-                            jnp.asarray(faces), bias, width)
-    caps, slots = (1 << 20, 256), 1 << 17
-    pair_point, pair_face, total, _, needs = jax.jit(
-        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
-        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width))
-    total = int(total)
-    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
-    found = np.zeros(cover.shape, bool)
-    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
-    must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
+    must, missed = _search_against_formula(*_terminator(subdivisions, seed), bias, width,
+                                           dtype, (1 << 20, 256), 1 << 17)
     assert must.sum() > 300, must.sum()  # the terminator shadows itself
-    assert not np.any(must & ~found), np.argwhere(must & ~found)[:5]
+    assert not np.any(missed), np.argwhere(missed)[:5]
 
 
 def _edge_on(seed, width):
@@ -381,21 +373,9 @@ def _edge_on(seed, width):
 def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
     """Slivers seen nearly edge-on from the points they shade, at angles on both sides of
     the coverage's cut: the search keeps every pair the formula keeps."""
-    from diffphong.soft_shadows import search
-
     points, valid, vertices, faces = _edge_on(seed, width)
-    cast = lambda a: jnp.asarray(a, dtype)
-    cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
-                            jnp.asarray(faces), BIAS, width)
-    caps, slots = (1 << 20, 1024), 1 << 16
-    pair_point, pair_face, total, _, needs = jax.jit(
-        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
-        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(BIAS), cast(width))
-    total = int(total)
-    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
-    found = np.zeros(cover.shape, bool)
-    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
-    must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
+    must, missed = _search_against_formula(points, valid, vertices, faces, BIAS, width, dtype,
+                                           (1 << 20, 1024), 1 << 16)
     own = must[np.arange(len(points)), 2 + np.arange(len(points))]
     assert own.sum() > 100, own.sum()  # most slivers shade their own point
-    assert not np.any(must & ~found), np.argwhere(must & ~found)[:5]
+    assert not np.any(missed), np.argwhere(missed)[:5]
