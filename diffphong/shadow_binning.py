@@ -6,6 +6,7 @@ count of what the binning needs (`host_needs`)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import equinox as eqx
@@ -65,10 +66,26 @@ BIG_TILES = 512
 BIG_SLOTS = 8
 
 
+#: the soft search's binnings, by the distance from the light of a point's candidates: those
+#: at least `fraction` times the point's (all their points are) shade it with a sharpening of
+#: at least fraction / (1 - fraction), which narrows the margin by as much, so each level
+#: bins with that margin (the first, from 0, the full one) in tiles of its own (finer where
+#: the margin is narrow): a receiver's own neighbours, near it, come from the last level,
+#: of few triangles a tile
+SOFT_FRACTIONS = (0.0, 0.8, 0.95)
+
+
+def soft_levels(num_faces: int) -> tuple[tuple[float, float, int], ...]:
+    """(fraction, margin scale, grid) of each binning of the soft search."""
+    fine = FINE_GRID if num_faces <= 1 << 15 else GRID
+    return tuple((f, (1.0 - f) / f if f else 1.0, grid)
+                 for f, grid in zip(SOFT_FRACTIONS, (SOFT_GRID, GRID, fine)))
+
+
 def grid_for(num_faces: int, soft: bool) -> int:
     """The tiles per cube-face side for the shadow rays of a (padded) mesh of `num_faces`
     faces: finer for hard shadows where the sort key allows; SOFT_GRID for the soft
-    binning of the full margin (the soft search bins its near occluders at GRID)."""
+    binning of the full margin (the soft search's nearer levels: `soft_levels`)."""
     if soft:
         return SOFT_GRID
     return FINE_GRID if num_faces <= 1 << 15 else GRID
@@ -244,10 +261,11 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int
     lights of a concrete scene need, the largest over its lights (NumPy float64)."""
     soft = scene.raster.mode == "soft"
     margin = soft_margin(float(scene.shadows.width)) if soft else 0.0
+    binnings = [(margin * scale, grid) for _, scale, grid in soft_levels(faces.shape[0])] \
+        if soft else [(0.0, grid_for(faces.shape[0], False))]
     pairs = wide = 0
-    for light in scene.lights:
+    for light, (margin, grid) in itertools.product(scene.lights, binnings):
         dirs = vertices[faces] - np.asarray(light.position, np.float64)
-        grid = grid_for(faces.shape[0], soft)
         _, box, fast = _fast_boxes(dirs, margin, np, grid, soft)
         general = face_boxes(dirs[~fast], margin, np, grid, soft)
         per_face = pair_count(*box, fast, xp=np).astype(np.int64)

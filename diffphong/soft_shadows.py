@@ -24,19 +24,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, GRID, _cross, _dot, _unit,
-                             bin_faces, by_work, distance_bounds, nearer, point_tiles,
-                             points_setup, soft_margin)
+from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _unit, bin_faces,
+                             by_work, distance_bounds, nearer, point_tiles, points_setup,
+                             soft_levels, soft_margin)
 
 #: kept pairs per step of the differentiable pass (`kept_visibility`)
 BLOCK = 1 << 15
 #: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
 #: `slots` (the exact test keeps a third of the listed pairs of a ball on the ground)
 KEPT_RATIO = 2
-#: triangles at least NEAR_SPLIT times a point's distance from the light (all their points
-#: are) shade it with a sharpening of at least NEAR_SPLIT / (1 - NEAR_SPLIT) = 4, so they are
-#: found in a second binning whose margin is a quarter of the first's
-NEAR_SPLIT = 0.8
 
 
 def coverage_terms(q, tri, light):
@@ -198,22 +194,30 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     capacity = caps[0]
     num_points = s_points.shape[0]
     margin = soft_margin(s_width)
-    # far triangles (below NEAR_SPLIT d) from the bins of the full margin, near ones from
-    # those of the sharpened margin: each triangle from one of them
-    split_of = lambda d, limit: jnp.minimum(NEAR_SPLIT * d, limit)  # noqa: E731
-    bins, q_all, d, first, limit, valid, far_count = points_setup(
-        s_points, valid, s_light, s_tri, s_bias, margin, caps, True, upto=split_of)
-    split = split_of(d, limit)
-    sharp_bins = bin_faces(s_tri - s_light, margin * (1.0 - NEAR_SPLIT) / NEAR_SPLIT,
-                           capacity, caps[1], True, GRID)
-    sharp_tile = point_tiles(q_all, GRID)  # finer than the first binning's (SOFT_GRID)
-    sharp_first = sharp_bins.start[sharp_tile]
-    in_tile = jnp.where(valid, sharp_bins.count[sharp_tile], 0)
-    skip = nearer(sharp_bins, sharp_first, in_tile, split, capacity)
-    counts = far_count + nearer(sharp_bins, sharp_first, in_tile, limit,
-                                capacity) - skip
-    sharp_first = sharp_first + skip  # each point's first near triangle
-    faces = jnp.concatenate([bins.face, sharp_bins.face])
+    levels = soft_levels(s_tri.shape[0])
+    # each triangle of a point's tile from one binning: the level whose distance range (a
+    # fraction of the point's distance from the light) holds its distance bound
+    cut_of = lambda f: lambda d, limit: jnp.minimum(f * d, limit)  # noqa: E731
+    bins, q_all, d, first, limit, valid, count = points_setup(
+        s_points, valid, s_light, s_tri, s_bias, margin, caps, True,
+        upto=cut_of(levels[1][0]))
+    all_bins, bases, ends, cuts = [bins], [first], [count], [jnp.zeros_like(d)]
+    for i, (fraction, scale, grid) in enumerate(levels[1:], 1):
+        level = bin_faces(s_tri - s_light, margin * scale, capacity, caps[1], True, grid)
+        tile = point_tiles(q_all, grid)
+        start_i = level.start[tile]
+        in_tile = jnp.where(valid, level.count[tile], 0)
+        cut = cut_of(fraction)(d, limit)
+        upper = limit if i + 1 == len(levels) else cut_of(levels[i + 1][0])(d, limit)
+        skip = nearer(level, start_i, in_tile, cut, capacity)
+        count = count + nearer(level, start_i, in_tile, upper, capacity) - skip
+        all_bins.append(level)
+        bases.append(start_i + skip)
+        ends.append(count)
+        cuts.append(cut)
+    cuts.append(limit)
+    counts = count
+    faces = jnp.concatenate([b.face for b in all_bins])
     # valid points first (those with no binned triangle still test the big ones): work is
     # one more than a valid point's count, and chunks with no valid point are skipped
     order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0))
@@ -222,17 +226,23 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     tan_a = 2.0 * half_chord * (1.0 + PLANE_SLACK)  # the cone seen from a point
     cos_a = 1.0 / jnp.sqrt(1.0 + tan_a * tan_a)
     sin_a = tan_a * cos_a
-    far_big, sharp_big = jnp.sum(bins.big_used), jnp.sum(sharp_bins.big_used)
-    big_face = jnp.concatenate([bins.big_face, sharp_bins.big_face])
-    big_bound = jnp.concatenate([bins.big_bound, sharp_bins.big_bound])
+    # the big triangles of every level, in one list: (level, slot) for each used slot
+    used = jnp.concatenate([b.big_used for b in all_bins])
+    num_big = jnp.sum(used)
+    (big_slot,) = jnp.nonzero(used, size=used.shape[0], fill_value=0)
+    big_face = jnp.concatenate([b.big_face for b in all_bins])[big_slot]
+    big_bound = jnp.concatenate([b.big_bound for b in all_bins])[big_slot]
+    big_level = (big_slot // BIG_SLOTS).astype(jnp.int32)
     lanes = jnp.arange(CHUNK)
 
     def one_chunk(c, state):
         ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
         cnt = jnp.maximum(jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,)) - 1, 0)
         pad = c * CHUNK + lanes >= num_points  # whole chunks: the last may hold copies of 0
-        base, near, ok_point = first[ids], limit[ids], valid[ids] & ~pad
-        far_cnt, sharp_base, cut = far_count[ids], sharp_first[ids] - far_count[ids], split[ids]
+        ok_point = valid[ids] & ~pad
+        end = [e[ids] for e in ends]  # the j-th candidate is of the first level j < end
+        base = [b[ids] - (e if i else 0) for i, (b, e) in enumerate(zip(bases, [0] + end))]
+        cut = jnp.stack([x[ids] for x in cuts])  # (levels + 1, CHUNK)
         q = [q_all[ids, i] for i in range(3)]
         qh = _unit(q)
         dist = d[ids]
@@ -259,10 +269,12 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
             take = take & plane_pretest(row, q, dist, cos_a, sin_a, s_bias)
             return append(face, take, state)
 
-        def one(carry):  # the j-th of the tile's triangles nearer than the point: the far
-            j, state = carry  # ones', then the near ones'
-            slot = jnp.where(j < far_cnt, jnp.minimum(base + j, capacity - 1),
-                             capacity + jnp.minimum(sharp_base + j, capacity - 1))
+        def one(carry):  # the j-th of the tile's triangles nearer than the point: those of
+            j, state = carry  # the first level, then of the next, ...
+            slot = (len(levels) - 1) * capacity + jnp.minimum(base[-1] + j, capacity - 1)
+            for i in range(len(levels) - 2, -1, -1):
+                slot = jnp.where(j < end[i], i * capacity + jnp.minimum(base[i] + j,
+                                                                        capacity - 1), slot)
             return j + 1, keep(faces[slot], j < cnt, state)
 
         # the big triangles, which every point tests: exactly, for their cones (a ground
@@ -270,19 +282,17 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
         # plane pre-test (for a ground plane, points seen grazing it)
         def one_big(carry):
             i, state = carry
-            slot = jnp.where(i < far_big, i, BIG_SLOTS + i - far_big)
-            sharp = slot >= BIG_SLOTS
-            lo, hi = jnp.where(sharp, cut, 0.0), jnp.where(sharp, near, cut)
-            face = jnp.broadcast_to(big_face[slot], ids.shape)
-            live = ok_point & (big_bound[slot] >= lo) & (big_bound[slot] < hi) & \
-                plane_pretest(list(table[big_face[slot]]), q, dist, cos_a, sin_a, s_bias)
+            lo, hi = cut[big_level[i]], cut[big_level[i] + 1]
+            face = jnp.broadcast_to(big_face[i], ids.shape)
+            live = ok_point & (big_bound[i] >= lo) & (big_bound[i] < hi) & \
+                plane_pretest(list(table[big_face[i]]), q, dist, cos_a, sin_a, s_bias)
             take = jax.lax.cond(
                 jnp.any(live), lambda _: _block_terms(s_points[ids], s_light, s_tri[face],
                                                       s_width, s_bias, dist, live) > 0,
                 lambda _: jnp.zeros(live.shape, bool), None)
             return i + 1, append(face, take, state)
 
-        _, state = jax.lax.while_loop(lambda s: s[0] < far_big + sharp_big, one_big,
+        _, state = jax.lax.while_loop(lambda s: s[0] < num_big, one_big,
                                       (jnp.int32(0), state))
         _, state = jax.lax.while_loop(lambda s: s[0] < chunk_max[c] - 1, one,
                                       (jnp.int32(0), state))
@@ -293,8 +303,8 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     _, (pair_point, pair_face, total) = jax.lax.while_loop(  # every chunk holding a valid point
         lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), state))
-    needs = (jnp.maximum(bins.needed, sharp_bins.needed),
-             jnp.maximum(bins.wide_needed, sharp_bins.wide_needed))
+    needs = (jnp.max(jnp.stack([b.needed for b in all_bins])),
+             jnp.max(jnp.stack([b.wide_needed for b in all_bins])))
     return pair_point, pair_face, total, d, needs
 
 
