@@ -28,7 +28,7 @@ from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _un
                              by_work, distance_bounds, nearer, point_tiles, points_setup,
                              soft_levels, soft_margin)
 
-#: kept pairs per step of the differentiable pass (`kept_visibility`)
+#: pairs per step of the exact and the differentiable passes (`_exact_keep`, `kept_sums`)
 BLOCK = 1 << 15
 #: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
 #: `slots` (the exact test keeps a third of the listed pairs of a ball on the ground)
@@ -102,13 +102,13 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     # the exact test, without gradients, leaves the differentiable pass the kept pairs only,
     # in a list of slots / KEPT_RATIO (more is an overflow of `slots`, reported as needing
     # KEPT_RATIO times the kept pairs)
-    keep = _exact_keep(*(sg(a) for a in (points, light_position, tri, width, bias, d)),
-                       pair_point, pair_face, total)
+    keep, sums = _exact_keep(*(sg(a) for a in (points, light_position, tri, width, bias, d)),
+                             pair_point, pair_face, total)
     kept_size = max(1, slots // KEPT_RATIO)
     pair_point, pair_face, kept = _compacted(keep, pair_point, pair_face, kept_size,
                                              points.shape[0])
-    vis = kept_visibility(points, light_position, tri, width, sg(bias), d, pair_point,
-                          pair_face, kept)
+    vis = jnp.exp(-kept_sums(points, light_position, tri, width, sg(bias), d, pair_point,
+                             pair_face, kept, sums))
     return vis, needs + (jnp.maximum(total, KEPT_RATIO * kept),)
 
 
@@ -336,9 +336,10 @@ def _padded(pair_point, pair_face, n):
 
 
 def _exact_keep(points, light, tri, width, bias, d, pair_point, pair_face, total):
-    """Whether each listed pair has a coverage above 1e-4 (the exact test, no gradients):
-    BLOCK pairs a step, each step gathering its own points and corners (no copy of the
-    list's), those past `total` skipped."""
+    """Whether each listed pair has a coverage above 1e-4 (the exact test, no gradients),
+    and each point's sum of its kept pairs' terms (N,): BLOCK pairs a step, each step
+    gathering its own points and corners (no copy of the list's), those past `total`
+    skipped."""
     n = points.shape[0]
     rows, faces, starts = _padded(pair_point, pair_face, n)
     block = rows.shape[1]
@@ -349,13 +350,14 @@ def _exact_keep(points, light, tri, width, bias, d, pair_point, pair_face, total
         def active(_):
             at = jnp.minimum(row, n - 1)
             return _block_terms(points[at], light, tri[face], width, bias, d[at],
-                                start + jnp.arange(block) < total) > 0
+                                start + jnp.arange(block) < total)
 
-        return None, jax.lax.cond(start < total, active, lambda _: jnp.zeros(block, bool),
-                                  None)
+        return None, jax.lax.cond(start < total, active,
+                                  lambda _: jnp.zeros(block, points.dtype), None)
 
-    _, keep = jax.lax.scan(step, None, (rows, faces, starts))
-    return keep.reshape(-1)[:pair_point.shape[0]]
+    _, terms = jax.lax.scan(step, None, (rows, faces, starts))
+    sums = jax.ops.segment_sum(terms.reshape(-1), rows.reshape(-1), n + 1)[:n]
+    return terms.reshape(-1)[:pair_point.shape[0]] > 0, sums
 
 
 def _compacted(keep, pair_point, pair_face, size, n):
@@ -367,15 +369,31 @@ def _compacted(keep, pair_point, pair_face, size, n):
             jnp.sum(keep, dtype=jnp.int32))
 
 
-def kept_visibility(points, light, tri, width, bias, d, pair_point, pair_face, total):
-    """`prod_j (1 - D_j)` over each point's kept triangles, the list of (pair_point,
-    pair_face) pairs of which the first `total` count, differentiable in the points (N, 3),
-    the light, the triangles' corners tri (F, 3, 3) and the width. Computed as
-    `exp(-sum_j softplus(x_j))`, x_j the logit of D_j (1 - sigmoid(x) = exp(-softplus(x))),
-    which is the product without its underflow: a triangle of D = 1 in floating point
-    leaves the others' gradients. The pairs are taken BLOCK at a time, those past `total`
-    skipped, each block rematerialized in the backward pass; their points and corners are
-    gathered before the scan, so that a step's cotangents are slices, not whole arrays."""
+@jax.custom_jvp
+def kept_sums(points, light, tri, width, bias, d, pair_point, pair_face, total, sums):
+    """Each point's `sum_j softplus(x_j)` over its kept triangles, x_j the logit of D_j
+    (visibility = `exp(-sum)`: 1 - sigmoid(x) = exp(-softplus(x)), which is the product
+    without its underflow: a triangle of D = 1 in floating point leaves the others'
+    gradients), differentiable in the points (N, 3), the light, the triangles' corners tri
+    (F, 3, 3) and the width, over the list of (pair_point, pair_face) pairs of which the
+    first `total` count. Its value is `sums`, which the exact test computed from the same
+    terms: only its derivatives compute them again (`_kept_terms_sum`), so that a forward
+    pass computes each kept pair once and a reverse pass twice, not three times."""
+    return sums
+
+
+@kept_sums.defjvp
+def _kept_sums_jvp(primals, tangents):
+    points, light, tri, width, bias, d, pair_point, pair_face, total, sums = primals
+    _, out = jax.jvp(lambda *x: _kept_terms_sum(*x, bias, d, pair_point, pair_face, total),
+                     (points, light, tri, width), tangents[:4])
+    return sums, out
+
+
+def _kept_terms_sum(points, light, tri, width, bias, d, pair_point, pair_face, total):
+    """`kept_sums` computed: the pairs taken BLOCK at a time, those past `total` skipped,
+    each block rematerialized in the backward pass; their points and corners are gathered
+    before the scan, so that a step's cotangents are slices, not whole arrays."""
     n = points.shape[0]
     rows, faces, starts = _padded(pair_point, pair_face, n)
     blocks, block = rows.shape
@@ -395,4 +413,4 @@ def kept_visibility(points, light, tri, width, bias, d, pair_point, pair_face, t
                                   lambda _: jnp.zeros(block, points.dtype), None)
 
     _, terms = jax.lax.scan(step, None, xs)
-    return jnp.exp(-jax.ops.segment_sum(terms.reshape(-1), rows.reshape(-1), n + 1)[:n])
+    return jax.ops.segment_sum(terms.reshape(-1), rows.reshape(-1), n + 1)[:n]
