@@ -13,9 +13,11 @@ pre-tests (the window on the triangle's distances, its cone of directions widene
 margin, and its plane against the narrow cone seen from P toward the light, which a
 receiver's own neighbours fail) put those that may have a coverage above 1e-4 into one list
 of `slots` (point, triangle) pairs for all points (more is an overflow, reported as the
-camera's binning reports one). Their coverage is computed exactly, without gradients, to
-keep those above 1e-4 in a list of slots / KEPT_RATIO, where it is computed again,
-differentiably, so gradients reach the light, the occluders' vertices and the receiver.
+camera's binning reports one). Their coverage is computed exactly, without gradients: a
+point whose product falls below exp(-OPAQUE_SUM) is in the umbra (visibility 0), and the
+other points' pairs above 1e-4 are kept in a list of slots / KEPT_RATIO, where their
+derivatives are computed (`kept_sums`), so gradients reach the light, the occluders'
+vertices and the receiver.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _cross, _dot, _un
 
 #: pairs per step of the exact and the differentiable passes (`_exact_keep`, `kept_sums`)
 BLOCK = 1 << 15
+#: the sum of `softplus` terms above which the visibility (exp(-sum), below 1e-13) is 0
+OPAQUE_SUM = 30.0
 #: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
 #: `slots` (the exact test keeps a third of the listed pairs of a ball on the ground)
 KEPT_RATIO = 2
@@ -104,11 +108,16 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     # KEPT_RATIO times the kept pairs)
     keep, sums = _exact_keep(*(sg(a) for a in (points, light_position, tri, width, bias, d)),
                              pair_point, pair_face, total)
+    # a point whose sum exceeds OPAQUE_SUM is in the umbra: visibility 0, no gradient, and
+    # none of its pairs kept (a ball's shadow on the ground: a quarter of the kept pairs)
+    opaque = sums > OPAQUE_SUM
+    keep = keep & ~opaque[jnp.minimum(pair_point, points.shape[0] - 1)]
     kept_size = max(1, slots // KEPT_RATIO)
     pair_point, pair_face, kept = _compacted(keep, pair_point, pair_face, kept_size,
                                              points.shape[0])
-    vis = jnp.exp(-kept_sums(points, light_position, tri, width, sg(bias), d, pair_point,
-                             pair_face, kept, sums))
+    vis = jnp.where(opaque, 0.0, jnp.exp(-kept_sums(points, light_position, tri, width,
+                                                     sg(bias), d, pair_point, pair_face, kept,
+                                                     sums)))
     return vis, needs + (jnp.maximum(total, KEPT_RATIO * kept),)
 
 

@@ -34,6 +34,7 @@ import numpy as np
 
 BACKGROUND_EPS = 1e-10  # eps of the soft z-buffer's background term
 COVERAGE_MIN = 1e-4  # a soft piece takes part only where its coverage exceeds this
+OPAQUE_SUM = 30.0  # a soft visibility below exp(-OPAQUE_SUM) is 0 (the umbra)
 
 
 # --------------------------------------------------------------------------- parsing
@@ -680,7 +681,8 @@ def visibility(scene: Scene, points, position, chunk: int = 512) -> np.ndarray:
     scene (every object, either side) meets P + t L with bias < t < d - bias, else 0. In
     soft mode the product of (1 - coverage) over the triangles whose point seen nearest to
     the point's direction lies within the same window of distances from the light and whose
-    coverage exceeds 1e-4 (docs/SCENE_FORMAT.md)."""
+    coverage exceeds 1e-4, and 0 where that product is below exp(-30)
+    (docs/SCENE_FORMAT.md)."""
     out = np.ones(len(points))
     b = scene.shadow_bias
     for start in range(0, len(points), chunk):
@@ -700,7 +702,9 @@ def visibility(scene: Scene, points, position, chunk: int = 512) -> np.ndarray:
             coverage = np.where(x >= 0, 1 / (1 + np.exp(-np.abs(x))),
                                 np.exp(-np.abs(x)) / (1 + np.exp(-np.abs(x))))
             take = window & (coverage > COVERAGE_MIN) & (d[:, None] > 2 * b)
-            out[start:start + chunk] = np.prod(np.where(take, 1 - coverage, 1.0), -1)
+            vis = np.prod(np.where(take, 1 - coverage, 1.0), -1)
+            # the umbra: 0 where the sum of -log(1 - coverage) exceeds 30
+            out[start:start + chunk] = np.where(vis < np.exp(-OPAQUE_SUM), 0.0, vis)
         else:
             with np.errstate(invalid="ignore", divide="ignore"):
                 dirs = to_light / d[:, None]

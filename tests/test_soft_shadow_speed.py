@@ -104,9 +104,11 @@ def _coverage(points, valid, light, vertices, faces, bias, width):
 
 
 def _reference(points, valid, light, vertices, faces, bias, width):
-    """The documented visibility and, per point, the number of triangles taking part."""
+    """The documented visibility and, per point, the number of triangles taking part: the
+    product, 0 where it is below exp(-30) (the umbra)."""
     cover, take = _coverage(points, valid, light, vertices, faces, bias, width)
-    return jnp.prod(jnp.where(take, 1 - cover, 1.0), -1), jnp.sum(take, -1)
+    vis = jnp.prod(jnp.where(take, 1 - cover, 1.0), -1)
+    return jnp.where(vis < np.exp(-30.0), 0.0, vis), jnp.sum(take, -1)
 
 
 def _inputs(dtype):
@@ -154,6 +156,45 @@ def test_overflowing_slots_are_reported(x64):
     _, count = _reference(*args)
     _, needs = jax.jit(lambda *a: _ours(*a, slots=4))(*args)
     assert int(needs[2]) >= int(count.sum()) > 4
+
+
+def _stacks():
+    """Two floor points under stacks of three and of two triangles (each centred on the
+    point's direction from the light, at the height 2, 1.9, 1.8, of an inradius of 0.035
+    rad seen from the light), and the stacks' vertices and faces."""
+    light = np.array([0.0, 3.0, 0.0])
+    points = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.5]])
+    vertices = []
+    for point, heights in zip(points, ((2.0, 1.9, 1.8), (2.0, 1.9))):
+        for h in heights:
+            centre = light + (point - light) * (light[1] - h) / light[1]
+            r = 2 * 0.035 * np.linalg.norm(centre - light)
+            vertices += [centre + r * np.array([np.cos(a), 0.0, np.sin(a)])
+                         for a in np.radians([90.0, 210.0, 330.0])]
+    return light, points, np.array(vertices), np.arange(len(vertices)).reshape(-1, 3)
+
+
+def test_umbra_is_zero_beyond_the_opaque_sum(x64):
+    """The visibility is 0, with no gradient, where the sum of -log(1 - D_j) exceeds 30
+    (three stacked triangles), and exp(-sum) with its gradient just below (two)."""
+    light, points, vertices, faces = _stacks()
+    cover, take = _coverage(*(jnp.asarray(a) for a in (points, np.ones(2, bool), light,
+                                                       vertices)), jnp.asarray(faces),
+                            BIAS, WIDTH)
+    sums = -np.sum(np.where(np.asarray(take), np.log1p(-np.asarray(cover)), 0.0), -1)
+    assert sums[0] > 31 and 20 < sums[1] < 29 and np.asarray(take).sum() == 5, sums
+    args = (jnp.asarray(points), jnp.ones(2, bool), jnp.asarray(light),
+            jnp.asarray(vertices), jnp.asarray(faces), jnp.asarray(BIAS), jnp.asarray(WIDTH))
+    (vis, jac), (ref, ref_jac) = [jax.jit(lambda *a, fn=fn: (
+        fn(*a)[0], jax.jacrev(lambda v: fn(*a[:3], v, *a[4:])[0])(a[3])))(*args)
+        for fn in (_ours, _reference)]
+    assert float(vis[0]) == 0.0 and float(ref[0]) == 0.0
+    np.testing.assert_allclose(float(vis[1]), np.exp(-sums[1]), rtol=1e-9)
+    jac, ref_jac = np.asarray(jac), np.asarray(ref_jac)
+    assert not np.any(jac[0]) and not np.any(ref_jac[0])
+    scale = np.abs(ref_jac[1]).max()
+    assert scale > 0
+    np.testing.assert_allclose(jac[1], ref_jac[1], rtol=0, atol=1e-9 * scale)
 
 
 @pytest.mark.slow  # ~20 s cold each
