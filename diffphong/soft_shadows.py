@@ -53,8 +53,8 @@ def coverage_terms(q, tri, light):
     det = _dot(normal, a)  # = a . (b x c), without its cancellation in float32
     qh, ah, bh, ch = _unit(q), _unit(a), _unit(b), _unit(c)
     sign = jnp.where(det >= 0, 1.0, -1.0)
-    inside = best = near = None
-    for u, v in ((ah, bh), (bh, ch), (ch, ah)):
+    inside = best = near = code = None
+    for arc, (u, v) in enumerate(((ah, bh), (bh, ch), (ch, ah))):
         n = _cross(u, v)
         side = sign * _dot(qh, n) >= 0
         nh = _unit(n)
@@ -70,19 +70,58 @@ def coverage_terms(q, tri, light):
         foot = _unit(proj)
         point = tuple(jnp.where(within, foot[i], jnp.where(to_u <= to_v, u[i], v[i]))
                       for i in range(3))
+        branch = arc + jnp.where(within, WITHIN, jnp.where(to_u <= to_v, AT_U, 0))
         if best is None:
-            inside, best, near = side, chord2, point
+            inside, best, near, code = side, chord2, point, branch
         else:
             closer = chord2 < best
             inside, best = inside & side, jnp.where(closer, chord2, best)
             near = tuple(jnp.where(closer, point[i], near[i]) for i in range(3))
+            code = jnp.where(closer, branch, code)
     # the distance to the plane along the nearest direction (q itself inside), over |q|
     length = jnp.sqrt(jnp.maximum(_dot(q, q), 1e-30))
     toward = tuple(jnp.where(inside, q[i], near[i] * length) for i in range(3))
     nq = _dot(normal, toward)
     counts = (_dot(normal, normal) > 0) & (det != 0) & (nq != 0)
     lam = det / jnp.where(counts, nq, 1.0)
-    return jnp.where(inside, best, -best), lam, counts
+    code = (code + jnp.where(inside, INSIDE, 0)).astype(jnp.int32)
+    return jnp.where(inside, best, -best), lam, counts, code
+
+
+#: the bits of `coverage_terms`'s branch code above the nearest arc's index (0, 1, 2): its
+#: nearest point is within the arc, else at its first end (else its second); q is inside
+WITHIN, AT_U, INSIDE = 4, 8, 16
+
+
+def chosen_terms(q, tri, light, code):
+    """`coverage_terms`'s signed squared chord and lam along the branch that `code` names
+    (computed, without gradients, by `coverage_terms` itself), for triangles that count:
+    the same values and, branch by branch, the same derivatives, from one arc's
+    arithmetic instead of three arcs' and their selections."""
+    a = tuple(tri[i] - light[i] for i in range(3))
+    b = tuple(tri[3 + i] - light[i] for i in range(3))
+    c = tuple(tri[6 + i] - light[i] for i in range(3))
+    normal = _cross(tuple(b[i] - a[i] for i in range(3)), tuple(c[i] - a[i] for i in range(3)))
+    det = _dot(normal, a)
+    arc = code & 3
+    pick = lambda x, y, z: tuple(jnp.where(arc == 0, x[i], jnp.where(arc == 1, y[i], z[i]))  # noqa: E731
+                                 for i in range(3))
+    u, v = _unit(pick(a, b, c)), _unit(pick(b, c, a))
+    qh = _unit(q)
+    within, at_u, inside = (code & WITHIN) > 0, (code & AT_U) > 0, (code & INSIDE) > 0
+    nh = _unit(_cross(u, v))
+    s = _dot(qh, nh)
+    root = jnp.sqrt(jnp.maximum(1.0 - s * s, 0.0))
+    end = tuple(jnp.where(at_u, u[i], v[i]) for i in range(3))
+    chord2 = jnp.where(within, 2.0 * s * s / (1.0 + root),
+                       sum((qh[i] - end[i]) ** 2 for i in range(3)))
+    foot = _unit(tuple(qh[i] - s * nh[i] for i in range(3)))
+    length = jnp.sqrt(jnp.maximum(_dot(q, q), 1e-30))
+    toward = tuple(jnp.where(inside, q[i], jnp.where(within, foot[i], end[i]) * length)
+                   for i in range(3))
+    nq = _dot(normal, toward)
+    lam = det / jnp.where(nq != 0, nq, 1.0)
+    return jnp.where(inside, chord2, -chord2), lam
 
 
 def sharpening(lam, inside):
@@ -106,18 +145,19 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     # the exact test, without gradients, leaves the differentiable pass the kept pairs only,
     # in a list of slots / KEPT_RATIO (more is an overflow of `slots`, reported as needing
     # KEPT_RATIO times the kept pairs)
-    keep, sums = _exact_keep(*(sg(a) for a in (points, light_position, tri, width, bias, d)),
-                             pair_point, pair_face, total)
+    keep, code, sums = _exact_keep(
+        *(sg(a) for a in (points, light_position, tri, width, bias, d)), pair_point,
+        pair_face, total)
     # a point whose sum exceeds OPAQUE_SUM is in the umbra: visibility 0, no gradient, and
     # none of its pairs kept (a ball's shadow on the ground: a quarter of the kept pairs)
     opaque = sums > OPAQUE_SUM
     keep = keep & ~opaque[jnp.minimum(pair_point, points.shape[0] - 1)]
     kept_size = max(1, slots // KEPT_RATIO)
-    pair_point, pair_face, kept = _compacted(keep, pair_point, pair_face, kept_size,
-                                             points.shape[0])
+    pair_point, pair_face, code, kept = _compacted(keep, pair_point, pair_face, code,
+                                                   kept_size, points.shape[0])
     vis = jnp.where(opaque, 0.0, jnp.exp(-kept_sums(points, light_position, tri, width,
-                                                     sg(bias), d, pair_point, pair_face, kept,
-                                                     sums)))
+                                                     sg(bias), d, pair_point, pair_face,
+                                                     code, kept, sums)))
     return vis, needs + (jnp.maximum(total, KEPT_RATIO * kept),)
 
 
@@ -297,7 +337,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
                 plane_pretest(list(table[big_face[i]]), q, dist, cos_a, sin_a, s_bias)
             take = jax.lax.cond(
                 jnp.any(live), lambda _: _block_terms(s_points[ids], s_light, s_tri[face],
-                                                      s_width, s_bias, dist, live) > 0,
+                                                      s_width, s_bias, dist, live)[0] > 0,
                 lambda _: jnp.zeros(live.shape, bool), None)
             return i + 1, append(face, take, state)
 
@@ -321,15 +361,32 @@ def _block_terms(points, light, occ, width, bias, d, take):
     """`-log(1 - D)` = softplus of the coverage's logit for a block of pairs: the points
     (B, 3), their triangles' corners occ (B, 3, 3) and distances d (B,) from the light; a
     pair that is not taken (past the list, outside the window, or of coverage up to 1e-4)
-    gives 0 and is not differentiated (double where)."""
+    gives 0. And each pair's branch code (`coverage_terms`). Not differentiated."""
     q = [points[:, i] - light[i] for i in range(3)]
-    signed, lam, ok = coverage_terms(q, [occ[:, i // 3, i % 3] for i in range(9)],
-                                     [light[i] for i in range(3)])
+    signed, lam, ok, code = coverage_terms(q, [occ[:, i // 3, i % 3] for i in range(9)],
+                                           [light[i] for i in range(3)])
     dd = jnp.maximum(d, 1e-30)
-    sg = jax.lax.stop_gradient
-    take = take & ok & (sg(lam) > bias / dd) & (sg(lam) < 1.0 - bias / dd)
+    take = take & ok & (lam > bias / dd) & (lam < 1.0 - bias / dd)
     logit = jnp.where(take, signed * sharpening(lam, take), 0.0)
-    take = take & (sg(logit) > -sg(width) * COVERAGE_LOGIT)  # coverage above 1e-4
+    take = take & (logit > -width * COVERAGE_LOGIT)  # coverage above 1e-4
+    return jnp.where(take, jax.nn.softplus(logit / width), 0.0), code
+
+
+def _chosen_block_terms(points, light, occ, width, bias, d, code, take):
+    """`_block_terms` of kept pairs (those that `take`) along their branch `code`:
+    differentiable in the points, the light, the corners and the width; 0 elsewhere, and
+    not differentiated there (double where). The window and the cut at 1e-4 are tested
+    again on the values computed here: a pair that the exact test kept by a rounding (a
+    receiver's own face seen edge-on, whose lam is ill-conditioned) but that fails them
+    here takes no part in the derivatives."""
+    q = [points[:, i] - light[i] for i in range(3)]
+    signed, lam = chosen_terms(q, [occ[:, i // 3, i % 3] for i in range(9)],
+                               [light[i] for i in range(3)], code)
+    sg = jax.lax.stop_gradient
+    dd = jnp.maximum(d, 1e-30)
+    take = take & (sg(lam) > bias / dd) & (sg(lam) < 1.0 - bias / dd)
+    logit = jnp.where(take, signed * sharpening(lam, take), 0.0)
+    take = take & (sg(logit) > -sg(width) * COVERAGE_LOGIT)
     return jnp.where(take, jax.nn.softplus(logit / width), 0.0)
 
 
@@ -346,9 +403,9 @@ def _padded(pair_point, pair_face, n):
 
 def _exact_keep(points, light, tri, width, bias, d, pair_point, pair_face, total):
     """Whether each listed pair has a coverage above 1e-4 (the exact test, no gradients),
-    and each point's sum of its kept pairs' terms (N,): BLOCK pairs a step, each step
-    gathering its own points and corners (no copy of the list's), those past `total`
-    skipped."""
+    its branch code (`coverage_terms`), and each point's sum of its kept pairs' terms (N,):
+    BLOCK pairs a step, each step gathering its own points and corners (no copy of the
+    list's), those past `total` skipped."""
     n = points.shape[0]
     rows, faces, starts = _padded(pair_point, pair_face, n)
     block = rows.shape[1]
@@ -361,62 +418,69 @@ def _exact_keep(points, light, tri, width, bias, d, pair_point, pair_face, total
             return _block_terms(points[at], light, tri[face], width, bias, d[at],
                                 start + jnp.arange(block) < total)
 
-        return None, jax.lax.cond(start < total, active,
-                                  lambda _: jnp.zeros(block, points.dtype), None)
+        return None, jax.lax.cond(start < total, active, lambda _: (
+            jnp.zeros(block, points.dtype), jnp.zeros(block, jnp.int32)), None)
 
-    _, terms = jax.lax.scan(step, None, (rows, faces, starts))
+    _, (terms, code) = jax.lax.scan(step, None, (rows, faces, starts))
     sums = jax.ops.segment_sum(terms.reshape(-1), rows.reshape(-1), n + 1)[:n]
-    return terms.reshape(-1)[:pair_point.shape[0]] > 0, sums
+    size = pair_point.shape[0]
+    return terms.reshape(-1)[:size] > 0, code.reshape(-1)[:size], sums
 
 
-def _compacted(keep, pair_point, pair_face, size, n):
+def _compacted(keep, pair_point, pair_face, pair_code, size, n):
     """The pairs where `keep`, moved to the front of a list of `size` (pair_point N and
-    pair_face 0 past the end; those past it are dropped), and their count."""
+    pair_face, pair_code 0 past the end; those past it are dropped), and their count."""
     at = jnp.where(keep, jnp.cumsum(keep, dtype=jnp.int32) - 1, size)
     return (jnp.full(size, n, jnp.int32).at[at].set(pair_point, mode="drop"),
             jnp.zeros(size, jnp.int32).at[at].set(pair_face, mode="drop"),
+            jnp.zeros(size, jnp.int32).at[at].set(pair_code, mode="drop"),
             jnp.sum(keep, dtype=jnp.int32))
 
 
 @jax.custom_jvp
-def kept_sums(points, light, tri, width, bias, d, pair_point, pair_face, total, sums):
+def kept_sums(points, light, tri, width, bias, d, pair_point, pair_face, pair_code, total,
+              sums):
     """Each point's `sum_j softplus(x_j)` over its kept triangles, x_j the logit of D_j
     (visibility = `exp(-sum)`: 1 - sigmoid(x) = exp(-softplus(x)), which is the product
     without its underflow: a triangle of D = 1 in floating point leaves the others'
     gradients), differentiable in the points (N, 3), the light, the triangles' corners tri
     (F, 3, 3) and the width, over the list of (pair_point, pair_face) pairs of which the
-    first `total` count. Its value is `sums`, which the exact test computed from the same
-    terms: only its derivatives compute them again (`_kept_terms_sum`), so that a forward
-    pass computes each kept pair once and a reverse pass twice, not three times."""
+    first `total` count, each along its branch `pair_code`. Its value is `sums`, which the
+    exact test computed from the same terms: only its derivatives compute them again
+    (`_kept_terms_sum`), so that a forward pass computes each kept pair once."""
     return sums
 
 
 @kept_sums.defjvp
 def _kept_sums_jvp(primals, tangents):
-    points, light, tri, width, bias, d, pair_point, pair_face, total, sums = primals
-    _, out = jax.jvp(lambda *x: _kept_terms_sum(*x, bias, d, pair_point, pair_face, total),
+    points, light, tri, width, bias, d, pair_point, pair_face, pair_code, total, sums = primals
+    _, out = jax.jvp(lambda *x: _kept_terms_sum(*x, bias, d, pair_point, pair_face,
+                                                pair_code, total),
                      (points, light, tri, width), tangents[:4])
     return sums, out
 
 
-def _kept_terms_sum(points, light, tri, width, bias, d, pair_point, pair_face, total):
-    """`kept_sums` computed: the pairs taken BLOCK at a time, those past `total` skipped,
-    each block rematerialized in the backward pass; their points and corners are gathered
-    before the scan, so that a step's cotangents are slices, not whole arrays."""
+def _kept_terms_sum(points, light, tri, width, bias, d, pair_point, pair_face, pair_code,
+                    total):
+    """`kept_sums` computed: the pairs taken BLOCK at a time along their branches, those
+    past `total` skipped, each block rematerialized in the backward pass; their points and
+    corners are gathered before the scan, so that a step's cotangents are slices, not
+    whole arrays."""
     n = points.shape[0]
     rows, faces, starts = _padded(pair_point, pair_face, n)
     blocks, block = rows.shape
     at, k = jnp.minimum(rows, n - 1).reshape(-1), faces.reshape(-1)
+    codes = jnp.pad(pair_code, (0, rows.size - pair_code.shape[0])).reshape(blocks, block)
     xs = (points[at].reshape(blocks, block, 3), tri[k].reshape(blocks, block, 3, 3),
-          d[at].reshape(blocks, block), starts)
+          d[at].reshape(blocks, block), codes, starts)
 
     @jax.checkpoint
     def step(_, x):
-        p, occ, dist, start = x
+        p, occ, dist, code, start = x
 
         def active(_):
-            return _block_terms(p, light, occ, width, bias, dist,
-                                start + jnp.arange(block) < total)
+            return _chosen_block_terms(p, light, occ, width, bias, dist, code,
+                                       start + jnp.arange(block) < total)
 
         return None, jax.lax.cond(start < total, active,
                                   lambda _: jnp.zeros(block, points.dtype), None)
