@@ -437,6 +437,10 @@ def _compacted(keep, pair_point, pair_face, pair_code, size, n):
             jnp.sum(keep, dtype=jnp.int32))
 
 
+_SPARE_POINT = np.array([0.0, 0.0, 2.0])
+_SPARE_TRIANGLE = np.array([[1.0, 0.0, 1.0], [-1.0, 1.0, 1.0], [-1.0, -1.0, 1.0]])
+
+
 @jax.custom_jvp
 def kept_sums(points, light, tri, width, bias, d, pair_point, pair_face, pair_code, total,
               sums):
@@ -465,14 +469,23 @@ def _kept_terms_sum(points, light, tri, width, bias, d, pair_point, pair_face, p
     """`kept_sums` computed: the pairs taken BLOCK at a time along their branches, those
     past `total` skipped, each block rematerialized in the backward pass; their points and
     corners are gathered before the scan, so that a step's cotangents are slices, not
-    whole arrays."""
+    whole arrays, and those past `total` are not gathered nor scattered back (out of
+    bounds: a point and a triangle in front of the light instead, whose terms, not taken,
+    have finite derivatives)."""
     n = points.shape[0]
     rows, faces, starts = _padded(pair_point, pair_face, n)
     blocks, block = rows.shape
-    at, k = jnp.minimum(rows, n - 1).reshape(-1), faces.reshape(-1)
+    at = rows.reshape(-1)  # N past the end: out of bounds
+    live = at < n
+    k = jnp.where(live, faces.reshape(-1), tri.shape[0])
     codes = jnp.pad(pair_code, (0, rows.size - pair_code.shape[0])).reshape(blocks, block)
-    xs = (points[at].reshape(blocks, block, 3), tri[k].reshape(blocks, block, 3, 3),
-          d[at].reshape(blocks, block), codes, starts)
+    fill = dict(mode="fill", fill_value=0.0)
+    base = jax.lax.stop_gradient(light)
+    spare_p, spare_t = (jnp.asarray(a, points.dtype) for a in (_SPARE_POINT, _SPARE_TRIANGLE))
+    p = jnp.where(live[:, None], points.at[at].get(**fill), base + spare_p)
+    occ = jnp.where(live[:, None, None], tri.at[k].get(**fill), base + spare_t)
+    xs = (p.reshape(blocks, block, 3), occ.reshape(blocks, block, 3, 3),
+          d.at[at].get(mode="fill", fill_value=1.0).reshape(blocks, block), codes, starts)
 
     @jax.checkpoint
     def step(_, x):
