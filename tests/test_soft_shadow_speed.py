@@ -3,7 +3,9 @@ docs/SCENE_FORMAT.md ("Shadows") written out here independently: every point aga
 triangle, float64, no binning. Values and gradients (points, light, vertices, width; reverse
 and forward mode) on a small scene: a receiver floor, two occluder quads and a tetrahedron
 under a point light, with points deep in an umbra (D = 1 exactly), in penumbrae, on the
-occluders themselves (their own faces fall outside the window), lit, and invalid."""
+occluders themselves (their own faces fall outside the window), lit, and invalid; and the
+umbra's cut (stacked triangles on either side of it). The search's pre-tests against the same
+formula: tests/test_soft_shadow_search.py."""
 
 from __future__ import annotations
 
@@ -185,16 +187,22 @@ def test_umbra_is_zero_beyond_the_opaque_sum(x64):
     assert sums[0] > 31 and 20 < sums[1] < 29 and np.asarray(take).sum() == 5, sums
     args = (jnp.asarray(points), jnp.ones(2, bool), jnp.asarray(light),
             jnp.asarray(vertices), jnp.asarray(faces), jnp.asarray(BIAS), jnp.asarray(WIDTH))
-    (vis, jac), (ref, ref_jac) = [jax.jit(lambda *a, fn=fn: (
-        fn(*a)[0], jax.jacrev(lambda v: fn(*a[:3], v, *a[4:])[0])(a[3])))(*args)
-        for fn in (_ours, _reference)]
+    # the stacks share no vertex: the gradient of the sum is each point's on its own stack's
+    def vis_and_grad(fn):
+        def total(v):
+            vis = fn(*args[:3], v, *args[4:])[0]
+            return jnp.sum(vis), vis
+        (_, vis), grad = jax.jit(jax.value_and_grad(total, has_aux=True))(args[3])
+        return vis, grad
+
+    (vis, grad), (ref, ref_grad) = vis_and_grad(_ours), vis_and_grad(_reference)
     assert float(vis[0]) == 0.0 and float(ref[0]) == 0.0
     np.testing.assert_allclose(float(vis[1]), np.exp(-sums[1]), rtol=1e-9)
-    jac, ref_jac = np.asarray(jac), np.asarray(ref_jac)
-    assert not np.any(jac[0]) and not np.any(ref_jac[0])
-    scale = np.abs(ref_jac[1]).max()
+    grad, ref_grad = np.asarray(grad), np.asarray(ref_grad)
+    assert not np.any(grad[:9]) and not np.any(ref_grad[:9])  # the umbra's stack
+    scale = np.abs(ref_grad[9:]).max()
     assert scale > 0
-    np.testing.assert_allclose(jac[1], ref_jac[1], rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(grad[9:], ref_grad[9:], rtol=0, atol=1e-9 * scale)
 
 
 @pytest.mark.slow  # ~20 s cold each
@@ -240,183 +248,3 @@ def test_float32_values_match_brute_force(x64):
     grads = jax.grad(_loss(_ours, jnp.ones(ref.shape[0])), argnums=(0, 1, 2, 3))(
         *(lambda p, v, l, vv, f, b, w: (p, l, vv, w, v, f, b))(*_inputs(jnp.float32)))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
-
-
-def _clutter(seed):
-    """A floor under a light, 60 random triangles between them (sizes from 1e-3 to 3: so
-    slivers, and triangles reaching past 90 degrees from the light; random orientations,
-    some nearly edge-on to the light) and 30 small ones hovering just above the floor, whose
-    sharpened penumbrae come from the second binning; points on the floor, many of them
-    near the hovering triangles' shadows, and on the triangles themselves."""
-    rng = np.random.default_rng(seed)
-    floor = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 3], [-4, 0, 4]], np.float64)
-    centres = np.stack([rng.uniform(-1.5, 1.5, 60), rng.uniform(0.2, 2.9, 60),
-                        rng.uniform(-1.5, 1.5, 60)], -1)
-    sizes = np.exp(rng.uniform(np.log(1e-3), np.log(3.0), 60))[:, None, None]
-    corners = centres[:, None] + sizes * rng.normal(size=(60, 3, 3))
-    corners[:5, :, 1] = centres[:5, None, 1]  # flat, at the light's height range
-    low = np.stack([rng.uniform(-2, 2, 30), rng.uniform(0.3, 0.7, 30),
-                    rng.uniform(-2, 2, 30)], -1)
-    hover = low[:, None] + rng.uniform(0.05, 0.3, (30, 1, 1)) * rng.normal(size=(30, 3, 3)) \
-        * np.array([1.0, 0.1, 1.0])
-    hover[..., 1] = np.maximum(hover[..., 1], 0.01)
-    corners = np.concatenate([corners, hover])
-    vertices = np.concatenate([floor, corners.reshape(-1, 3)])
-    faces = np.concatenate([[[0, 2, 1], [0, 3, 2]], 4 + np.arange(270).reshape(90, 3)])
-    xs = rng.uniform(-3, 3, (400, 2))
-    on_floor = np.stack([xs[:, 0], np.zeros(400), xs[:, 1]], -1)
-    # in the penumbrae of the hovering triangles: just outside the edges of their shadows
-    shade = LIGHT + (hover - LIGHT) * (LIGHT[1] / (LIGHT[1] - hover[..., 1:2]))  # (30, 3, 3)
-    edge = rng.integers(0, 3, 900)
-    start, end = shade[np.arange(900) // 30, edge], shade[np.arange(900) // 30, (edge + 1) % 3]
-    along = start + rng.uniform(0, 1, (900, 1)) * (end - start)
-    out = along - shade[np.arange(900) // 30].mean(1)
-    out -= np.sum(out * (end - start), -1, keepdims=True) * (end - start) / np.sum(
-        (end - start) ** 2, -1, keepdims=True)
-    near = along + rng.uniform(0, 0.06, (900, 1)) * out / np.linalg.norm(out, axis=-1,
-                                                                         keepdims=True)
-    near[:, 1] = 0.0
-    bary = rng.dirichlet(np.ones(3), 200)
-    on_tri = np.einsum("nk,nkc->nc", bary, corners[rng.integers(0, 90, 200)])
-    points = np.concatenate([on_floor, near, on_tri])
-    return points, np.ones(len(points), bool), vertices, faces.astype(np.int32)
-
-
-def _search_against_formula(points, valid, vertices, faces, bias, width, dtype, caps, slots):
-    """The pairs the formula keeps (coverage above 1e-4 in float64; in float32 above 1.2e-4,
-    off the cut's rounding), (N, F), and those of them the search missed; the search must
-    fit its capacities."""
-    from diffphong.soft_shadows import search
-
-    cast = lambda a: jnp.asarray(a, dtype)
-    cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
-                            jnp.asarray(faces), bias, width)
-    pair_point, pair_face, total, _, needs = jax.jit(
-        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
-        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width))
-    total = int(total)
-    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
-    found = np.zeros(cover.shape, bool)
-    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
-    must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
-    return must, must & ~found
-
-
-@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float32"),
-                                                (2, 1e-5, "float32")])
-def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
-    """The search's cheap pre-tests drop no pair of coverage above 1e-4 (float64 formula;
-    in float32, none above 1.2e-4, off the cut's rounding)."""
-    must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype,
-                                           (1 << 20, 256), 1 << 15)
-    assert must.sum() > 200  # the scene has shadows to find
-    assert not np.any(missed), np.argwhere(missed)[:5]
-
-
-def test_float32_fine_sphere_does_not_shadow_its_lit_cap():
-    """A 20,480-face sphere 4 units from the light: in float32, the lit points away from
-    the terminator (N.L > 0.1, where no face of a convex mesh can cover them) keep
-    visibility 1. Each face's distance to its plane from the light was once computed as
-    a . (b x c) of corners 4 units out, whose cancellation left whole faces darkened."""
-    from data_synth.meshes import icosphere
-
-    vertices, faces = icosphere(5)
-    vertices = np.asarray(vertices, np.float64)
-    tri = vertices[faces]
-    light = np.array([2.0, 2.0, 3.0])
-    rng = np.random.default_rng(0)
-    bary = rng.dirichlet(np.ones(3), len(faces))
-    points = np.einsum("fk,fkc->fc", bary, tri)
-    normals = points / np.linalg.norm(points, axis=-1, keepdims=True)
-    to_light = light - points
-    facing = np.sum(normals * to_light, -1) / np.linalg.norm(to_light, axis=-1)
-    lit = facing > 0.1
-    assert lit.sum() > 4000
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    vis, needs = jax.jit(lambda p, l, v: soft_visibility(
-        p, jnp.asarray(lit), l, v, jnp.asarray(faces, jnp.int32), f32(2.3e-4), f32(1e-4),
-        (1 << 21, 1 << 14), 1 << 20))(f32(points), f32(light), f32(vertices))
-    assert int(needs[0]) <= 1 << 21 and int(needs[1]) <= 1 << 14 and int(needs[2]) <= 1 << 20
-    np.testing.assert_array_equal(np.asarray(vis)[lit], 1.0)
-
-
-def _terminator(subdivisions, seed):
-    """A coarse sphere's terminator, where a receiver shadows itself: points on the faces
-    that barely face the light (0 <= N.L < 0.08), many of them a few biases from an edge,
-    whose neighbours across it are seen from the point at the angles where their coverage
-    falls through 1e-4 (the plane pre-test's cone and its distance past the bias)."""
-    from data_synth.meshes import icosphere
-
-    vertices, faces = icosphere(subdivisions)
-    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int32)
-    tri = vertices[faces]
-    centre = tri.mean(1)
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    to_light = LIGHT - centre
-    facing = np.sum(normal * to_light, -1) / np.linalg.norm(to_light, axis=-1)
-    rim = np.flatnonzero((facing >= 0) & (facing < 0.08))
-    rng = np.random.default_rng(seed)
-    which = rim[rng.integers(0, len(rim), 3000)]
-    bary = rng.dirichlet(np.ones(3), 3000)
-    # half of them within 1e-4 to 1e-1 of an edge, in barycentric units
-    near_edge = np.arange(3000) < 1500
-    k = rng.integers(0, 3, 3000)
-    small = 10.0 ** rng.uniform(-4, -1, 3000)
-    bary[near_edge, k[near_edge]] = small[near_edge]
-    bary /= bary.sum(1, keepdims=True)
-    points = np.einsum("nk,nkc->nc", bary, tri[which])
-    return points, np.ones(len(points), bool), vertices, faces
-
-
-@pytest.mark.parametrize("subdivisions, seed, width, dtype", [(2, 0, 1e-4, "float64"),
-                                                              (2, 1, 1e-3, "float32")])
-def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtype):
-    """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
-    that the formula keeps: the receiver's neighbours, whose planes pass next to the point,
-    are the pairs that the plane pre-test decides (float32: above 1.2e-4, as above)."""
-    bias = 1e-4 * 2 * np.sqrt(3)  # the default rule: 1e-4 of the bounding box's diagonal
-    must, missed = _search_against_formula(*_terminator(subdivisions, seed), bias, width,
-                                           dtype, (1 << 20, 256), 1 << 17)
-    assert must.sum() > 300, must.sum()  # the terminator shadows itself
-    assert not np.any(missed), np.argwhere(missed)[:5]
-
-
-def _edge_on(seed, width):
-    """Points on a floor, each with a sliver in a plane that passes within half a bias of
-    it at an angle gamma to its direction to the light, up to 1.3 times the angle where the
-    coverage falls through 1e-4 (seen from the point, the sliver lies at gamma from the
-    light): the plane pre-test's cone decides these pairs by its half-angle and its sides."""
-    rng = np.random.default_rng(seed)
-    n = 300
-    floor = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 3], [-4, 0, 4]], np.float64)
-    points = np.stack([rng.uniform(-2, 2, n), np.zeros(n), rng.uniform(-2, 2, n)], -1)
-    u = LIGHT - points
-    u /= np.linalg.norm(u, axis=-1, keepdims=True)
-    side = np.cross(u, rng.normal(size=(n, 3)))
-    side /= np.linalg.norm(side, axis=-1, keepdims=True)
-    across = np.cross(u, side)
-    alpha = np.arctan(np.sqrt(width * np.log(1e4 - 1)))
-    gamma = rng.uniform(0, 1.3, (n, 1)) * alpha
-    along = np.cos(gamma) * u + np.sin(gamma) * side
-    normal = np.cross(along, across)
-    base = points + rng.uniform(-0.5, 0.5, (n, 1)) * BIAS * normal
-    r0, r1 = rng.uniform(0.02, 0.3, (n, 1)), rng.uniform(0.3, 0.8, (n, 1))
-    half = rng.uniform(0.01, 0.05, (n, 1))
-    corners = np.stack([base + r0 * along, base + r1 * along - half * across,
-                        base + r1 * along + half * across], 1)
-    vertices = np.concatenate([floor, corners.reshape(-1, 3)])
-    faces = np.concatenate([[[0, 2, 1], [0, 3, 2]], 4 + np.arange(3 * n).reshape(n, 3)])
-    return points, np.ones(n, bool), vertices, faces.astype(np.int32)
-
-
-@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (2, 1e-3, "float32")])
-def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
-    """Slivers seen nearly edge-on from the points they shade, at angles on both sides of
-    the coverage's cut: the search keeps every pair the formula keeps."""
-    points, valid, vertices, faces = _edge_on(seed, width)
-    must, missed = _search_against_formula(points, valid, vertices, faces, BIAS, width, dtype,
-                                           (1 << 20, 1024), 1 << 16)
-    own = must[np.arange(len(points)), 2 + np.arange(len(points))]
-    assert own.sum() > 100, own.sum()  # most slivers shade their own point
-    assert not np.any(missed), np.argwhere(missed)[:5]
