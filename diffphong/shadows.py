@@ -37,7 +37,8 @@ from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable a
     Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces, by_work, default_bias,
     distance_bounds, face_boxes, host_needs, nearer, pair_count, point_tiles, points_setup,
     soft_margin)
-from .soft_shadows import coverage_terms, sharpening, soft_visibility  # noqa: F401
+from .soft_coverage import coverage_terms, sharpening  # noqa: F401
+from .soft_shadows import soft_visibility  # noqa: F401
 
 
 # ----------------------------------------------------------------------------- hard

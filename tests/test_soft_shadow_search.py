@@ -1,4 +1,4 @@
-"""The soft search's pre-tests (diffphong/soft_shadows.py, `search`) against the formula of
+"""The soft search's pre-tests (diffphong/soft_search.py) against the formula of
 docs/SCENE_FORMAT.md as tests/test_soft_shadow_speed.py writes it out: every pair of coverage
 above 1e-4 is found, in clutter (slivers, triangles past 90 degrees, hovering ones), at a
 coarse sphere's self-shadowing terminator, for slivers seen nearly edge-on, and a fine
@@ -57,7 +57,7 @@ def _search_against_formula(points, valid, vertices, faces, bias, width, dtype, 
     """The pairs the formula keeps (coverage above 1e-4 in float64; in float32 above 1.2e-4,
     off the cut's rounding), (N, F), and those of them the search missed; the search must
     fit its capacities."""
-    from diffphong.soft_shadows import search
+    from diffphong.soft_search import search
 
     cast = lambda a: jnp.asarray(a, dtype)
     cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
