@@ -102,30 +102,35 @@ def default_bias(vertices: np.ndarray) -> float:
 
 
 #: per cube face (+x, -x, +y, -y, +z, -z): which axes are its x, y and z, and z's sign
-_FRAME_AXES = np.array([[(a + 1) % 3, (a + 2) % 3, a] for a in (0, 0, 1, 1, 2, 2)])
+_FRAME_AXES = np.array([[(a + 1) % 3, (a + 2) % 3, a] for a in (0, 0, 1, 1, 2, 2)], np.int32)
 _FRAME_SIGNS = np.array([[1.0, 1.0, 1.0 - 2.0 * (f % 2)] for f in range(6)])
+
+
+#: the frustum's four planes a x + b y - k z = 0, (a, b), and its four corner rays
+#: (+-k, +-k, 1), as (sign x, sign y)
+_PLANES = np.array([(1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)])
+_CORNER_RAYS = np.array([(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)])
 
 
 def _corner_ray_hits(x, y, z, k, xp):
     """Whether the four corner rays (+-k, +-k, 1) of each face's frustum meet each triangle
-    (corners x, y, z: (6, F, 3) in the faces' frames), either side, beyond the light: (6, F, 4)."""
-    o = [(x[..., i], y[..., i], z[..., i]) for i in range(3)]
+    (corners x, y, z: (6, F, 3) in the faces' frames), either side, beyond the light: (6, F, 4)
+    (the rays on a last axis: one copy of the test, not four, to compile)."""
+    o = [(x[..., i, None], y[..., i, None], z[..., i, None]) for i in range(3)]
     e1 = tuple(o[1][i] - o[0][i] for i in range(3))
     e2 = tuple(o[2][i] - o[0][i] for i in range(3))
     s = tuple(-o[0][i] for i in range(3))
     q = _cross(s, e1)
-    hits = []
-    for sx, sy in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
-        d = (sx * k, sy * k, 1.0)
-        p = _cross(d, e2)
-        det = _dot(e1, p)
-        ok = det != 0
-        inv = 1.0 / xp.where(ok, det, 1.0)
-        b1 = _dot(s, p) * inv
-        b2 = _dot(d, q) * inv
-        t = _dot(e2, q) * inv
-        hits.append(ok & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0))
-    return xp.stack(hits, -1)
+    rays = xp.asarray(_CORNER_RAYS, x.dtype)
+    d = (rays[:, 0] * k, rays[:, 1] * k, 1.0)
+    p = _cross(d, e2)
+    det = _dot(e1, p)
+    ok = det != 0
+    inv = 1.0 / xp.where(ok, det, 1.0)
+    b1 = _dot(s, p) * inv
+    b2 = _dot(d, q) * inv
+    t = _dot(e2, q) * inv
+    return ok & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0)
 
 
 def soft_pad(u0, u1, v0, v1, margin, k, xp):
@@ -152,16 +157,17 @@ def face_boxes(dirs, margin, xp=jnp, grid=GRID, soft=False):
     # the clipped polygon's possible corners: the triangle's corners, its edges' crossings
     # of the frustum's planes a x + b y - k z = 0, and the frustum's corner rays
     xn, yn, zn = (xp.roll(w, -1, axis=-1) for w in (x, y, z))  # each edge's other end
-    px, py, pz, pok = [x], [y], [z], [xp.ones(x.shape, bool)]
-    for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-        gi, gj = a * x + b * y - k * z, a * xn + b * yn - k * zn
-        cross = (gi * gj <= 0) & (gi != gj)
-        t = gi / xp.where(cross, gi - gj, 1.0)
-        px.append(x + t * (xn - x))
-        py.append(y + t * (yn - y))
-        pz.append(z + t * (zn - z))
-        pok.append(cross)
-    px, py, pz, pok = (xp.concatenate(w, -1) for w in (px, py, pz, pok))  # (6, F, 15)
+    # the planes on a new axis after the corners' (one copy of the crossings to compile)
+    plane = xp.asarray(_PLANES, x.dtype)
+    a, b = plane[:, 0], plane[:, 1]
+    ex, ey, ez, exn, eyn, ezn = (w[..., None] for w in (x, y, z, xn, yn, zn))
+    gi, gj = a * ex + b * ey - k * ez, a * exn + b * eyn - k * ezn  # (6, F, 3, 4)
+    cross = (gi * gj <= 0) & (gi != gj)
+    t = gi / xp.where(cross, gi - gj, 1.0)
+    flat = lambda w: w.reshape(w.shape[:-2] + (w.shape[-2] * w.shape[-1],))  # noqa: E731
+    px, py, pz = (xp.concatenate([w, flat(ew + t * (ewn - ew))], -1)
+                  for w, ew, ewn in ((x, ex, exn), (y, ey, eyn), (z, ez, ezn)))
+    pok = xp.concatenate([xp.ones(x.shape, bool), flat(cross)], -1)  # (6, F, 15)
     tol = k * (1 + 1e-6)
     pok = pok & (pz > 0) & (xp.abs(px) <= tol * pz) & (xp.abs(py) <= tol * pz)
     safe = xp.where(pok, pz, 1.0)

@@ -428,6 +428,13 @@ def test_fit_with_cached_visibility(tmp_path):
     assert error > 0.01, error
 
 
+def _host_scene(light):
+    """What `host_needs` reads of a scene: hard mode, one light at `light`."""
+    return type("Scene", (), {"raster": type("R", (), {"mode": "hard"}),
+                              "shadows": type("S", (), {"width": 1e-4}),
+                              "lights": [type("L", (), {"position": light})]})
+
+
 @pytest.mark.slow  # each floor compiles its binning, 8-15 s
 @pytest.mark.parametrize("cells, light", [(3, [0.5, -1.5, 0.5]), (2, [1.2, 2.2, 1.0]),
                                           (8, [0.0, 0.3, 0.0])])
@@ -438,13 +445,22 @@ def test_host_count_of_shadow_pairs_equals_the_device_count(cells, light):
     light just above (some big, some not)."""
     from diffphong import shadow_binning as sb
 
-    class Scene:  # what host_needs reads
-        raster = type("R", (), {"mode": "hard"})
-        shadows = type("S", (), {"width": 1e-4})
-        lights = [type("L", (), {"position": light})]
-
     vertices, faces = (np.asarray(a) for a in _floor(cells=cells))
-    pairs, wide = sb.host_needs(Scene, vertices.astype(float), faces)
+    pairs, wide = sb.host_needs(_host_scene(light), vertices.astype(float), faces)
     dirs = jnp.asarray(vertices[faces] - np.asarray(light), jnp.float32)
     bins = sb.bin_faces(dirs, jnp.zeros(()), 1 << 17, 256, False)
     assert (pairs, wide) == (int(bins.needed), int(bins.wide_needed))
+
+
+def test_host_count_of_a_triangle_inside_one_cube_face():
+    """By hand: a small triangle straight ahead of the light, its directions within u, v in
+    [-0.01, 0.01] of the +z cube face, is no wide triangle (none takes the general path,
+    whose boxes of no triangle are empty), and its box widened by SLACK covers tiles 63 and
+    64 of 128 on each axis: 4 pairs."""
+    from diffphong import shadow_binning as sb
+
+    vertices = np.array([[-0.01, -0.01, 1.0], [0.01, -0.01, 1.0], [0.0, 0.01, 1.0]])
+    assert sb.host_needs(_host_scene([0.0, 0.0, 0.0]), vertices, np.array([[0, 1, 2]])) == (4, 0)
+    for xp in (np, jnp):
+        boxes = sb.face_boxes(xp.zeros((0, 3, 3)), 0.0, xp, sb.FINE_GRID)
+        assert all(np.shape(b) == (6, 0) for b in boxes)
