@@ -90,7 +90,15 @@ HARD_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(HARD_CASES))
+# the default run has each extension in each shading mode once (general attenuation with
+# flat shading in supersampling2-flat-objects, the Blinn lobe with Phong shading in
+# blinn-phong-mixed-objects); these combinations again run in the slow step
+SLOW_HARD_CASES = {"attenuation-flat", "blinn-phong-two-lights", "blinn-gouraud-ortho",
+                   "supersampling2-phong"}
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow)
+                                  if c in SLOW_HARD_CASES else c for c in HARD_CASES])
 def test_hard_extensions_match_reference(tmp_path, case):
     scene, meshes = HARD_CASES[case]()
     path = write_scene(tmp_path, scene, meshes)

@@ -106,12 +106,13 @@ CASES = {
 }
 
 
-# the default run covers each projection, shading mode, clipping plane and extension once;
-# the rest of the matrix runs in the slow step
+# the default run covers each projection, the Phong and Gouraud modes, each clipping plane
+# and extension once (flat shading: test_extensions.py's default cases); the rest of the
+# matrix runs in the slow step
 SLOW_CASES = {"floor-behind-eye-gouraud-nocull", "perspective-flat", "orthographic-flat",
               "no-attenuation", "attenuation-k3", "two-objects-gouraud-ortho", "two-objects-flat",
               "near-cut-inside-ortho", "far-cut-ortho-flat", "tilted-up-ortho", "tall-image",
-              "file-normals-gouraud"}
+              "file-normals-gouraud", "orthographic-phong", "perspective-gouraud"}
 
 
 @pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES

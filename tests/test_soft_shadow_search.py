@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from diffphong.soft_search import search
 from test_soft_shadow_speed import BIAS, LIGHT, _coverage, soft_visibility
 
 
@@ -53,33 +54,53 @@ def _clutter(seed):
     return points, np.ones(len(points), bool), vertices, faces.astype(np.int32)
 
 
-def _search_against_formula(points, valid, vertices, faces, bias, width, dtype, caps, slots):
-    """The pairs the formula keeps (coverage above 1e-4 in float64; in float32 above 1.2e-4,
-    off the cut's rounding), (N, F), and those of them the search missed; the search must
-    fit its capacities."""
-    from diffphong.soft_search import search
+#: every search test's inputs are padded to one shape (points, faces) and capacities, so
+#: that the search compiles once a dtype for all of them
+SHAPE = (3000, 320)
+SEARCH_CAPS, SEARCH_SLOTS = (1 << 20, 1024), 1 << 17
 
+
+_search = jax.jit(search, static_argnums=(6, 7))
+
+
+def _search_against_formula(points, valid, vertices, faces, bias, width, dtype):
+    """The pairs the formula keeps (coverage above 1e-4 in float64; in float32 above 1.2e-4,
+    off the cut's rounding), (N, F), and those of them the search missed; the search, given
+    the inputs padded to SHAPE (invalid copies of the first point, copies of the last
+    triangle, whose pairs are not counted), must fit its capacities."""
     cast = lambda a: jnp.asarray(a, dtype)
     cover, take = _coverage(*(jnp.asarray(a) for a in (points, valid, LIGHT, vertices)),
                             jnp.asarray(faces), bias, width)
-    pair_point, pair_face, total, _, needs = jax.jit(
-        lambda *a: search(*a, jnp.asarray(valid), caps, slots))(
-        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width))
+    (n, f), (size, count) = points.shape[:1] + faces.shape[:1], SHAPE
+    assert n <= size and f <= count
+    points = np.concatenate([points, np.repeat(points[:1], size - n, 0)])
+    valid = np.concatenate([valid, np.zeros(size - n, bool)])
+    faces = np.concatenate([faces, np.repeat(faces[-1:], count - f, 0)])
+    pair_point, pair_face, total, _, needs = _search(
+        cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width),
+        jnp.asarray(valid), SEARCH_CAPS, SEARCH_SLOTS)
     total = int(total)
-    assert total <= slots and int(needs[0]) <= caps[0] and int(needs[1]) <= caps[1]
+    assert total <= SEARCH_SLOTS and int(needs[0]) <= SEARCH_CAPS[0] and \
+        int(needs[1]) <= SEARCH_CAPS[1]
+    pair_point, pair_face = np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]
+    real = (pair_point < n) & (pair_face < f)
     found = np.zeros(cover.shape, bool)
-    found[np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]] = True
+    found[pair_point[real], pair_face[real]] = True
     must = np.asarray(take) & (np.asarray(cover) > (1e-4 if dtype == "float64" else 1.2e-4))
     return must, must & ~found
 
 
-@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (1, 1e-3, "float32"),
-                                                (2, 1e-5, "float32")])
+# the float32 cases (the default dtype, whose rounding the slacks are for) run by default;
+# the float64 ones, a second compiled search, in the slow step
+F64 = pytest.mark.slow
+
+
+@pytest.mark.parametrize("seed, width, dtype", [pytest.param(0, 1e-4, "float64", marks=F64),
+                                                (1, 1e-3, "float32"), (2, 1e-5, "float32")])
 def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
     """The search's cheap pre-tests drop no pair of coverage above 1e-4 (float64 formula;
     in float32, none above 1.2e-4, off the cut's rounding)."""
-    must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype,
-                                           (1 << 20, 256), 1 << 15)
+    must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype)
     assert must.sum() > 200  # the scene has shadows to find
     assert not np.any(missed), np.argwhere(missed)[:5]
 
@@ -140,15 +161,15 @@ def _terminator(subdivisions, seed):
     return points, np.ones(len(points), bool), vertices, faces
 
 
-@pytest.mark.parametrize("subdivisions, seed, width, dtype", [(2, 0, 1e-4, "float64"),
-                                                              (2, 1, 1e-3, "float32")])
+@pytest.mark.parametrize("subdivisions, seed, width, dtype", [
+    pytest.param(2, 0, 1e-4, "float64", marks=F64), (2, 1, 1e-3, "float32")])
 def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtype):
     """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
     that the formula keeps: the receiver's neighbours, whose planes pass next to the point,
     are the pairs that the plane pre-test decides (float32: above 1.2e-4, as above)."""
     bias = 1e-4 * 2 * np.sqrt(3)  # the default rule: 1e-4 of the bounding box's diagonal
     must, missed = _search_against_formula(*_terminator(subdivisions, seed), bias, width,
-                                           dtype, (1 << 20, 256), 1 << 17)
+                                           dtype)
     assert must.sum() > 300, must.sum()  # the terminator shadows itself
     assert not np.any(missed), np.argwhere(missed)[:5]
 
@@ -181,13 +202,13 @@ def _edge_on(seed, width):
     return points, np.ones(n, bool), vertices, faces.astype(np.int32)
 
 
-@pytest.mark.parametrize("seed, width, dtype", [(0, 1e-4, "float64"), (2, 1e-3, "float32")])
+@pytest.mark.parametrize("seed, width, dtype", [pytest.param(0, 1e-4, "float64", marks=F64),
+                                                (2, 1e-3, "float32")])
 def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
     """Slivers seen nearly edge-on from the points they shade, at angles on both sides of
     the coverage's cut: the search keeps every pair the formula keeps."""
     points, valid, vertices, faces = _edge_on(seed, width)
-    must, missed = _search_against_formula(points, valid, vertices, faces, BIAS, width, dtype,
-                                           (1 << 20, 1024), 1 << 16)
+    must, missed = _search_against_formula(points, valid, vertices, faces, BIAS, width, dtype)
     own = must[np.arange(len(points)), 2 + np.arange(len(points))]
     assert own.sum() > 100, own.sum()  # most slivers shade their own point
     assert not np.any(missed), np.argwhere(missed)[:5]

@@ -56,8 +56,10 @@ def _points(vertices):
     return points, valid
 
 
+@jax.jit
 def _coverage(points, valid, light, vertices, faces, bias, width):
-    """Every point's coverage by every triangle (N, F), and which of them take part."""
+    """Every point's coverage by every triangle (N, F), and which of them take part (one
+    compiled program a shape: eagerly, its hundred operations compile one by one)."""
     tri = vertices[faces] - light  # (F, 3, 3) corners from the light
     q = points - light  # (N, 3)
     dist = jnp.sqrt(jnp.sum(q * q, -1))
@@ -142,28 +144,72 @@ def test_scene_covers_the_cases(x64):
     assert np.sum(vis == 1.0) >= 100 and count.max() >= 2 and count[-1] == 0
 
 
+def _with_vertex_grad(fn):
+    """`fn`'s visibility, needs and gradient of the visibility's sum w.r.t. the vertices, as
+    one jitted program (the value and umbra tests share it: their scenes have one shape)."""
+    def total(vertices, points, valid, light, faces, bias, width):
+        vis, needs = fn(points, valid, light, vertices, faces, bias, width)
+        return jnp.sum(vis), (vis, needs)
+
+    grad = jax.jit(jax.value_and_grad(total, has_aux=True))
+
+    def run(points, valid, light, vertices, faces, bias, width):
+        (_, (vis, needs)), g = grad(vertices, points, valid, light, faces, bias, width)
+        return np.asarray(vis), needs, np.asarray(g)
+    return run
+
+
+_ours_with_grad = _with_vertex_grad(_ours)
+_reference_with_grad = _with_vertex_grad(_reference)
+
+
 def test_values_and_slots_match_brute_force(x64):
     args = _inputs(jnp.float64)
     valid = np.asarray(args[1])
-    ref, count = _reference(*args)
-    vis, needs = jax.jit(_ours)(*args)
-    np.testing.assert_allclose(np.asarray(vis), np.asarray(ref), rtol=0, atol=1e-12)
+    (ref, count, ref_grad), (vis, needs, grad) = (f(*args) for f in (_reference_with_grad,
+                                                                     _ours_with_grad))
+    np.testing.assert_allclose(vis, ref, rtol=0, atol=1e-12)
+    scale = np.abs(ref_grad).max()
+    assert scale > 0
+    np.testing.assert_allclose(grad, ref_grad, rtol=0, atol=1e-10 * scale)
     # the search's pre-test keeps every pair the formula keeps, and not many more: the
     # floor's two triangles, whose cones it cannot use, pass for every floor point
     assert int(count.sum()) <= int(needs[2]) <= 4 * int(count.sum()) + 2 * int(np.sum(valid))
 
 
+def _crowded(dtype):
+    """`_inputs` with its occluders replaced by nine large triangles between the floor and
+    the light (five level ones at heights 0.6 to 1.5, four slanted between them), each
+    covering every floor point: more pairs than the 4,096 slots of `_ours` (the same shapes,
+    so the same program as the value test's)."""
+    points, valid, light, vertices, faces, bias, width = _inputs(dtype)
+    corners = []
+    for h in np.linspace(0.6, 1.5, 5):
+        r = 2.0 * (3.0 - h)  # twice the half-width at h of the cone over the floor square
+        corners.append([[0.1 - r, h, 0.2 - r], [0.1 + 2 * r, h, 0.2 - r],
+                        [0.1 - r, h + 0.01, 0.2 + 2 * r]])
+    stacked = np.concatenate([np.asarray(vertices)[:4], np.reshape(corners, (-1, 3))])
+    tri = np.array([[0, 2, 1], [0, 3, 2]] + [[4 + 3 * i, 5 + 3 * i, 6 + 3 * i]
+                                             for i in range(5)]
+                   + [[4 + 3 * i, 5 + 3 * i, 6 + 3 * (i + 1)] for i in range(4)],
+                   np.int32)
+    assert stacked.shape == vertices.shape and tri.shape == faces.shape
+    return points, valid, light, jnp.asarray(stacked, dtype), jnp.asarray(tri), bias, width
+
+
 def test_overflowing_slots_are_reported(x64):
-    args = _inputs(jnp.float64)
+    """More pairs than slots: the need reported is at least the formula's count."""
+    args = _crowded(jnp.float64)
     _, count = _reference(*args)
-    _, needs = jax.jit(lambda *a: _ours(*a, slots=4))(*args)
-    assert int(needs[2]) >= int(count.sum()) > 4
+    _, needs, _ = _ours_with_grad(*args)
+    assert int(needs[2]) >= int(count.sum()) > 4096, (int(needs[2]), int(count.sum()))
 
 
 def _stacks():
     """Two floor points under stacks of three and of two triangles (each centred on the
     point's direction from the light, at the height 2, 1.9, 1.8, of an inradius of 0.035
-    rad seen from the light), and the stacks' vertices and faces."""
+    rad seen from the light), and the stacks' vertices and faces; padded to the shapes of
+    `_inputs` (invalid points, faces on a tetrahedron above the light, which shade nothing)."""
     light = np.array([0.0, 3.0, 0.0])
     points = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.5]])
     vertices = []
@@ -173,34 +219,38 @@ def _stacks():
             r = 2 * 0.035 * np.linalg.norm(centre - light)
             vertices += [centre + r * np.array([np.cos(a), 0.0, np.sin(a)])
                          for a in np.radians([90.0, 210.0, 330.0])]
-    return light, points, np.array(vertices), np.arange(len(vertices)).reshape(-1, 3)
+    shape_vertices, shape_faces = _scene()
+    shape_points, _ = _points(shape_vertices)
+    pad_points = len(shape_points) - 2
+    above = [[0.3, 4.0, 0.2], [0.8, 4.0, 0.3], [0.4, 4.1, 0.7], [0.5, 4.5, 0.4]]
+    faces = np.concatenate([np.arange(15).reshape(-1, 3),
+                            15 + np.array([[0, 1, 2], [0, 1, 3], [1, 2, 3], [2, 0, 3],
+                                           [0, 2, 1], [0, 3, 1]])])
+    vertices = np.array(vertices + above)
+    assert vertices.shape == shape_vertices.shape and faces.shape == shape_faces.shape
+    points = np.concatenate([points, np.tile([[2.0, 0.0, 1.5]], (pad_points, 1))])
+    valid = np.arange(len(points)) < 2
+    assert points.shape == shape_points.shape
+    return light, points, valid, vertices, faces.astype(np.int32)
 
 
 def test_umbra_is_zero_beyond_the_opaque_sum(x64):
     """The visibility is 0, with no gradient, where the sum of -log(1 - D_j) exceeds 30
     (three stacked triangles), and exp(-sum) with its gradient just below (two)."""
-    light, points, vertices, faces = _stacks()
-    cover, take = _coverage(*(jnp.asarray(a) for a in (points, np.ones(2, bool), light,
-                                                       vertices)), jnp.asarray(faces),
-                            BIAS, WIDTH)
+    light, points, valid, vertices, faces = _stacks()
+    f64 = lambda a: jnp.asarray(a, jnp.float64)  # as `_inputs` casts: the same program
+    args = (f64(points), jnp.asarray(valid), f64(light), f64(vertices), jnp.asarray(faces),
+            f64(BIAS), f64(WIDTH))
+    cover, take = _coverage(*args)
     sums = -np.sum(np.where(np.asarray(take), np.log1p(-np.asarray(cover)), 0.0), -1)
-    assert sums[0] > 31 and 20 < sums[1] < 29 and np.asarray(take).sum() == 5, sums
-    args = (jnp.asarray(points), jnp.ones(2, bool), jnp.asarray(light),
-            jnp.asarray(vertices), jnp.asarray(faces), jnp.asarray(BIAS), jnp.asarray(WIDTH))
+    assert sums[0] > 31 and 20 < sums[1] < 29 and np.asarray(take).sum() == 5, sums[:2]
     # the stacks share no vertex: the gradient of the sum is each point's on its own stack's
-    def vis_and_grad(fn):
-        def total(v):
-            vis = fn(*args[:3], v, *args[4:])[0]
-            return jnp.sum(vis), vis
-        (_, vis), grad = jax.jit(jax.value_and_grad(total, has_aux=True))(args[3])
-        return vis, grad
-
-    (vis, grad), (ref, ref_grad) = vis_and_grad(_ours), vis_and_grad(_reference)
-    assert float(vis[0]) == 0.0 and float(ref[0]) == 0.0
-    np.testing.assert_allclose(float(vis[1]), np.exp(-sums[1]), rtol=1e-9)
-    grad, ref_grad = np.asarray(grad), np.asarray(ref_grad)
+    (vis, _, grad), (ref, _, ref_grad) = (f(*args) for f in (_ours_with_grad,
+                                                            _reference_with_grad))
+    assert vis[0] == 0.0 and ref[0] == 0.0
+    np.testing.assert_allclose(vis[1], np.exp(-sums[1]), rtol=1e-9)
     assert not np.any(grad[:9]) and not np.any(ref_grad[:9])  # the umbra's stack
-    scale = np.abs(ref_grad[9:]).max()
+    scale = np.abs(ref_grad[9:15]).max()
     assert scale > 0
     np.testing.assert_allclose(grad[9:], ref_grad[9:], rtol=0, atol=1e-9 * scale)
 

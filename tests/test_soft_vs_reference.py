@@ -72,7 +72,8 @@ SLOW_CASES = {"perspective-flat-s0.003-g0.0001-k8", "orthographic-gouraud-s0.003
               "near-cut-inside-phong-s0.003-g0.01-k8", "perspective-phong-s0.003-g0.01-k4",
               "perspective-gouraud-s0.0001-g0.01-k4", "perspective-flat-s0.0001-g0.01-k4",
               "orthographic-phong-s0.003-g0.0001-k8", "orthographic-phong-s0.0001-g0.0001-k8",
-              "orthographic-flat-s0.003-g0.01-k4", "far-cut-gouraud-s0.003-g0.0001-k8"}
+              "orthographic-flat-s0.003-g0.01-k4", "far-cut-gouraud-s0.003-g0.0001-k8",
+              "orthographic-gouraud-s0.0001-g0.0001-k8"}
 
 
 @pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES
