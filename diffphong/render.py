@@ -170,7 +170,7 @@ def grow_until_fits(call, caps: Capacities, k: int, key=None):
 def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     """Runs fn(scene, caps) -> (out, stats) on `scene` padded to its size classes, growing
     capacities until nothing overflows."""
-    scene = canonicalize(pad_scene(scene))
+    scene = shadows.with_closed(canonicalize(pad_scene(scene)))
     key = capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
     caps = capacities or CAPACITIES.get(key)
@@ -195,7 +195,15 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         out = jax.tree_util.tree_map(lambda x: eqx.error_if(x, flag, message)
                                      if eqx.is_inexact_array(x) else x, out)
         return out, caps
-    return grow_until_fits(lambda c: fn(scene, c), caps, k, key)
+    out, caps = grow_until_fits(lambda c: fn(scene, c), caps, k, key)
+    if scene.shadows is not None and scene.shadows.closed:
+        # a trace of the structure whose faces are traced cannot tell a closed mesh: its
+        # key is that of closed 0, with the capacities of every triangle binned
+        plain = shadows.with_closed(scene, 0)
+        if capacity_key(plain) not in CAPACITIES:
+            CAPACITIES[capacity_key(plain)] = shadows.first_capacities(
+                plain, caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0))
+    return out, caps
 
 
 def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
@@ -203,7 +211,7 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     multiplies them by `factor`, for traced renders whose geometry moves (a camera or vertex
     fit): under a transformation they cannot grow, and an overflow stops with an error.
     Returns the capacities now cached for the structure."""
-    scene = canonicalize(pad_scene(scene))
+    scene = shadows.with_closed(canonicalize(pad_scene(scene)))
     key = capacity_key(scene)
     reserved = RESERVED.get(key)
     if reserved is not None and CAPACITIES.get(key) == reserved \
@@ -239,7 +247,7 @@ def rasterize(scene: Scene, capacities: Capacities | None = None) -> Fragments:
 def shade_fragments(scene: Scene, fragments: Fragments) -> Float[Array, "H W 3"]:
     """Shades and blends precomputed fragments: exact when the geometry and camera are those
     the fragments were rasterized with (materials, lights, k, background may differ)."""
-    return _shade_jit(canonicalize(pad_scene(scene)), fragments)
+    return _shade_jit(shadows.with_closed(canonicalize(pad_scene(scene))), fragments)
 
 
 def reserve_shadow_capacities(scene: Scene, factor: float = 2.0) -> Scene:
@@ -249,6 +257,7 @@ def reserve_shadow_capacities(scene: Scene, factor: float = 2.0) -> Scene:
     shadows is returned as it is."""
     if scene.shadows is None:
         return scene
+    scene = shadows.with_closed(scene)
     _, caps = _run_binned(_render_program, shadows.with_capacities(
         scene, Capacities(1, 1)), None)
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())

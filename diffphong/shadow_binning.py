@@ -187,6 +187,53 @@ def face_boxes(dirs, margin, xp=jnp, grid=GRID, soft=False):
             any_ok)  # each (6, F)
 
 
+def is_closed(faces) -> bool:
+    """Whether the non-degenerate faces (F, 3) form closed surfaces, consistently oriented:
+    each directed edge appears once and its reverse once (host, NumPy)."""
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    if f.shape[0] < 4:
+        return False
+    a, b = f.reshape(-1), np.roll(f, -1, axis=1).reshape(-1)  # edges x->y, y->z, z->x
+    n = int(f.max()) + 1
+    edges, reverse = np.sort(a * n + b), np.sort(b * n + a)
+    return bool(np.all(edges[1:] != edges[:-1]) and np.array_equal(edges, reverse))
+
+
+def shadow_faces(tri, light, closed_ranges, xp=jnp):
+    """Which triangles (world corners `tri` (F, 3, 3)) the hard shadow rays of a point light
+    need to test: all but those of a closed object (`closed_ranges`: (start, end) of its
+    faces, `is_closed`) that face away from a light outside it. A segment from any point to
+    a light outside a closed surface that meets the surface leaves it last through a
+    triangle facing the light, which stays. The light is outside where the winding number of
+    the surface around it (the sum of its triangles' solid angles over 4 pi: 0 outside, +-1
+    inside) is below 1/4; the surface's orientation is the sign of its volume; a triangle
+    faces away where N . (light - corner) < -1e-6 |N| |light - corner|. None for no range."""
+    if not closed_ranges:
+        return None
+    pieces, at = [], 0
+    for start, end in closed_ranges:
+        if start > at:
+            pieces.append(xp.ones(start - at, bool))
+        t = tri[start:end] - light
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        det = xp.sum(a * xp.cross(b, c), -1)  # 6 x the signed volume of (light, a, b, c)
+        la, lb, lc = (xp.sqrt(xp.sum(w * w, -1)) for w in (a, b, c))
+        den = la * lb * lc + xp.sum(a * b, -1) * lc + xp.sum(a * c, -1) * lb \
+            + xp.sum(b * c, -1) * la
+        solid = xp.where(det != 0, 2.0 * xp.arctan2(det, den), 0.0)  # Van Oosterom-Strackee
+        outside = xp.abs(xp.sum(solid) / (4.0 * np.pi)) < 0.25
+        volume = xp.sum(det)
+        normal = xp.cross(b - a, c - a)
+        facing = -xp.sum(normal * a, -1) * xp.sign(volume)
+        scale = xp.sqrt(xp.sum(normal * normal, -1)) * la
+        pieces.append(~(outside & (volume != 0) & (facing < -1e-6 * scale)))
+        at = end
+    if at < tri.shape[0]:
+        pieces.append(xp.ones(tri.shape[0] - at, bool))
+    return xp.concatenate(pieces)
+
+
 def _tile(w, ok, xp, grid=GRID):
     return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (grid / 2.0)), 0,
                    grid - 1).astype(np.int32)
@@ -262,30 +309,36 @@ def soft_margin(width):
         2.0 * jnp.arcsin(jnp.minimum(chord / 2.0, 1.0))
 
 
-def host_needs(scene, vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
+def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
+               closed_ranges: tuple = ()) -> tuple[int, int]:
     """The (tile, triangle) pairs and the wide triangles (not inside one cube face) that the
-    lights of a concrete scene need, the largest over its lights (NumPy float64)."""
+    lights of a concrete scene need, the largest over its lights (NumPy float64); hard
+    shadows skip the triangles `shadow_faces` drops (`closed_ranges`)."""
     soft = scene.raster.mode == "soft"
     margin = soft_margin(float(scene.shadows.width)) if soft else 0.0
     binnings = [(margin * scale, grid) for _, scale, grid in soft_levels(faces.shape[0])] \
         if soft else [(0.0, grid_for(faces.shape[0], False))]
     pairs = wide = 0
     for light, (margin, grid) in itertools.product(scene.lights, binnings):
-        dirs = vertices[faces] - np.asarray(light.position, np.float64)
+        position = np.asarray(light.position, np.float64)
+        dirs = vertices[faces] - position
+        keep = None if soft else shadow_faces(vertices[faces], position, closed_ranges, np)
+        keep = np.ones(faces.shape[0], bool) if keep is None else keep
         _, box, fast = _fast_boxes(dirs, margin, np, grid, soft)
-        general = face_boxes(dirs[~fast], margin, np, grid, soft)
-        per_face = pair_count(*box, fast, xp=np).astype(np.int64)
-        per_face[~fast] += pair_count(*general, xp=np).sum(0)
+        wide_faces = ~fast & keep
+        general = face_boxes(dirs[wide_faces], margin, np, grid, soft)
+        per_face = pair_count(*box, fast & keep, xp=np).astype(np.int64)
+        per_face[wide_faces] += pair_count(*general, xp=np).sum(0)
         # the big list takes the first BIG_SLOTS in the device's order: those inside one cube
         # face, then the others, each nearest first
         bound = distance_bounds(dirs, np)
         level = np.floor(bound / max(bound.max(initial=0.0), 1e-30) * BOUND_LEVELS)
         near_first = np.argsort(level, kind="stable")
         ranked = np.concatenate([per_face[near_first][fast[near_first]],
-                                 per_face[near_first][~fast[near_first]]])
+                                 per_face[near_first][wide_faces[near_first]]])
         big = ranked[ranked > BIG_TILES][:BIG_SLOTS]
         total = int(per_face.sum()) - int(big.sum())
-        pairs, wide = max(pairs, total), max(wide, int(np.sum(~fast)))
+        pairs, wide = max(pairs, total), max(wide, int(np.sum(wide_faces)))
     return pairs, wide
 
 
@@ -315,9 +368,10 @@ class Bins(eqx.Module):
 
 
 def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
-              soft: bool, grid: int | None = None) -> Bins:
+              soft: bool, grid: int | None = None, keep: Array | None = None) -> Bins:
     """Sorted (tile, triangle) pairs of the triangles (corners `dirs` from the light), in
-    tiles of `grid` per cube-face side (default `grid_for`)."""
+    tiles of `grid` per cube-face side (default `grid_for`); where `keep` (F,) is given,
+    of those it keeps only."""
     num_faces = dirs.shape[0]
     # nearest first, by a bound rounded down to 1 / 2^16 of the largest (still a lower bound,
     # and ascending in rank): one sort of packed int32 keys, not an argsort of floats
@@ -329,8 +383,12 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
     grid = grid or grid_for(num_faces, soft)
     cube, box, fast = _fast_boxes(dirs, margin, jnp, grid, soft)
-    wide_needed = jnp.sum(~fast)
-    (wide,) = jnp.nonzero(~fast, size=wide_capacity, fill_value=0)
+    wide_mask = ~fast
+    if keep is not None:
+        keep = keep[order]
+        fast, wide_mask = fast & keep, wide_mask & keep
+    wide_needed = jnp.sum(wide_mask)
+    (wide,) = jnp.nonzero(wide_mask, size=wide_capacity, fill_value=0)
     general = face_boxes(dirs[wide], margin, jnp, grid, soft)  # (6, wide_capacity) each
     in_use = jnp.arange(wide_capacity) < wide_needed
     tx0, tx1, ty0, ty1 = (jnp.concatenate([f, g.reshape(-1)]) for f, g in zip(box, general))
@@ -397,14 +455,15 @@ def by_work(counts: Array):
     return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
 
 
-def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None):
+def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None,
+                 keep=None):
     """What both loops need: the bins, each point's direction q and distance d from the
     light, its tile's start, the distance within which a triangle may shade it, which points
     are tested at all, each point's count of candidates: its tile's triangles nearer than
     that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
-    for the loops test no others."""
+    for the loops test no others; only the triangles `keep` keeps are binned, where given."""
     capacity, wide_capacity = caps
-    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft)
+    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft, keep=keep)
     q = points - light_position
     d = jnp.sqrt(jnp.sum(q * q, -1))
     tile = point_tiles(q, grid_for(tri.shape[0], soft))

@@ -17,6 +17,9 @@ against the triangles of its tile. The frusta are widened a little, and the boxe
 rounding never loses a triangle: binning only chooses which exact tests run. Up to BIG_SLOTS
 triangles whose boxes cover more than BIG_TILES tiles (a ground plane under the light) are not
 binned: every point tests them, before its tile's, and a point they shadow tests no more.
+The triangles of a closed mesh that face away from a light outside it are not binned
+(`shadow_faces`): a segment that meets a closed surface leaves it last through a triangle
+facing the light.
 
 Soft visibility (soft mode) is diffphong/soft_shadows.py.
 
@@ -35,8 +38,8 @@ from jaxtyping import Array, Bool, Float
 from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable as shadows.*)
     BOUND_LEVELS, CHUNK, COVERAGE_LOGIT, COVERAGE_MIN, DEFAULT_SLOTS, GRID, MAX_WIDTH, SLACK,
     Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces, by_work, default_bias,
-    distance_bounds, face_boxes, host_needs, nearer, pair_count, point_tiles, points_setup,
-    soft_margin)
+    distance_bounds, face_boxes, host_needs, is_closed, nearer, pair_count, point_tiles,
+    points_setup, shadow_faces, soft_margin)
 from .soft_coverage import coverage_terms, sharpening  # noqa: F401
 from .soft_shadows import soft_visibility  # noqa: F401
 
@@ -82,14 +85,18 @@ def _big_hits(bins, points, valid, direction, d, limit, bias, table):
     return hit
 
 
-def hard_occluded(points, valid, light_position, vertices, faces, bias, caps):
-    """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed."""
+def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
+                  closed_ranges=()):
+    """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed;
+    the triangles of closed objects (`closed_ranges`) facing away from it are not tested
+    (`shadow_faces`)."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
     bins, q, d, first, limit, valid, counts = points_setup(
-        points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False)
+        points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False,
+        keep=shadow_faces(tri, light_position, closed_ranges))
     table = tri.reshape(-1, 9)
     direction = -q / jnp.where(d > 0, d, 1.0)[:, None]
     big = _big_hits(bins, points, valid, direction, d, limit, bias, table)
@@ -142,6 +149,56 @@ def _capacities(scene, num_faces: int) -> tuple[int, int, int]:
     return default_capacities(num_faces) + (DEFAULT_SLOTS,)
 
 
+def closed_ranges(scene) -> tuple[tuple[int, int], ...]:
+    """(start, end) among the scene's faces of each object that `Shadows.closed` marks."""
+    ranges, at = [], 0
+    for i, obj in enumerate(scene.objects):
+        n = obj.mesh.faces.shape[-2]
+        if scene.shadows.closed >> i & 1:
+            ranges.append((at, at + n))
+        at += n
+    return tuple(ranges)
+
+
+def with_closed(scene, mask: int | None = None):
+    """`scene` with `Shadows.closed` set for hard shadows of concrete faces: bit i where
+    object i's mesh is closed (`is_closed`, kept per face array in `caches.CLOSED`), or to
+    `mask` where given. Scenes without hard shadows, or with traced faces and no `mask`,
+    are returned as they are."""
+    import dataclasses
+
+    from .caches import CLOSED, PADDED_MAX
+
+    if scene.shadows is None or scene.raster.mode == "soft":
+        return scene
+    if mask is not None:
+        return dataclasses.replace(scene, shadows=dataclasses.replace(scene.shadows,
+                                                                      closed=mask))
+    faces = [o.mesh.faces for o in scene.objects]
+    if any(isinstance(f, jax.core.Tracer) for f in faces):
+        return scene
+    mask = 0
+    for i, f in enumerate(faces):
+        hit = CLOSED.get(id(f))
+        if hit is None or hit[0]() is not f:
+            if len(CLOSED) >= PADDED_MAX:
+                CLOSED.pop(next(iter(CLOSED)))
+            hit = CLOSED[id(f)] = (_ref(f), is_closed(np.asarray(f)))
+        mask |= int(hit[1]) << i
+    if mask == scene.shadows.closed:
+        return scene
+    return dataclasses.replace(scene, shadows=dataclasses.replace(scene.shadows, closed=mask))
+
+
+def _ref(x):
+    import weakref
+
+    try:
+        return weakref.ref(x)
+    except TypeError:  # a NumPy array may not be weakly referenced: keep it
+        return lambda: x
+
+
 def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."],
                  normals: Float[Array, "... 3"] | None = None):
     """Per light, the visibility of `points` (world space, shape (..., 1)), and what the
@@ -167,7 +224,8 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
                                         max(1, slots))
         else:
             hit, need = hard_occluded(flat, ok, light.position, geometry.vertices,
-                                      geometry.faces, shadows.bias, caps)
+                                      geometry.faces, shadows.bias, caps,
+                                      closed_ranges(scene))
             vis = jnp.where(hit, 0.0, 1.0).astype(points.dtype)
             need = need + (jnp.int32(0),)
         needs = tuple(jnp.maximum(a, b) for a, b in zip(needs, need))
@@ -208,6 +266,7 @@ def first_capacities(scene, caps):
         vertices.append(np.asarray(obj.mesh.vertices, np.float64))
         faces.append(np.asarray(obj.mesh.faces) + offset)
         offset += vertices[-1].shape[0]
-    pairs, wide = host_needs(scene, np.concatenate(vertices), np.concatenate(faces))
+    pairs, wide = host_needs(scene, np.concatenate(vertices), np.concatenate(faces),
+                             closed_ranges(scene))
     return caps._replace(shadow_pairs=_quarter_octave(int(pairs * 1.25) + 1),
                          shadow_wide=_pow2(int(wide * 1.25) + 1), shadow_slots=slots)

@@ -464,3 +464,87 @@ def test_host_count_of_a_triangle_inside_one_cube_face():
     for xp in (np, jnp):
         boxes = sb.face_boxes(xp.zeros((0, 3, 3)), 0.0, xp, sb.FINE_GRID)
         assert all(np.shape(b) == (6, 0) for b in boxes)
+
+
+def _cube(half=1.0, center=(0.0, 0.0, 0.0), flip=False):
+    """A closed cube, outward faces (inward with `flip`): 8 vertices, 12 triangles."""
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    faces = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    return half * corners + np.asarray(center), faces[:, ::-1] if flip else faces
+
+
+def test_closed_meshes_and_the_triangles_shadow_rays_skip():
+    """By hand, on a cube: closed; open without a face; not closed with one face flipped.
+    A light at (3, 0, 0) sees only the 2 triangles of the x = 1 side facing it, whatever the
+    cube's orientation; from inside (the origin) or on its surface (1, 0, 0) none is
+    skipped; an open mesh's never are."""
+    from diffphong import shadow_binning as sb
+
+    vertices, faces = _cube()
+    assert [q[0] for q in _cube()[1][::2]] == [0, 4, 0, 2, 0, 1]
+    outward = np.einsum("fi,fi->f", np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                                             vertices[faces[:, 2]] - vertices[faces[:, 0]]),
+                        vertices[faces].mean(1))
+    assert (outward > 0).all()
+    assert sb.is_closed(faces) and sb.is_closed(faces[:, ::-1])
+    assert not sb.is_closed(faces[2:])
+    assert not sb.is_closed(np.concatenate([faces[:1, ::-1], faces[1:]]))
+    assert sb.is_closed(np.concatenate([faces, np.zeros((4, 3), int)]))  # padding
+    x_side = vertices[faces][:, :, 0].min(1) == 1.0
+    for flip in (False, True):
+        tri = _cube(flip=flip)
+        tri = tri[0][tri[1]]
+        for xp in (np, jnp):
+            keep = np.asarray(sb.shadow_faces(xp.asarray(tri), xp.asarray([3.0, 0.0, 0.0]),
+                                              ((0, 12),), xp))
+            assert (keep == x_side).all(), keep
+            for light in ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.2, -0.9, 0.99]):
+                assert np.asarray(sb.shadow_faces(xp.asarray(tri), xp.asarray(light),
+                                                  ((0, 12),), xp)).all()
+    assert sb.shadow_faces(vertices[faces], np.zeros(3), (), np) is None
+
+
+def test_skipping_far_sides_of_closed_meshes_keeps_every_shadow():
+    """The hard shadow rays of points everywhere (inside the meshes too, and on their
+    surfaces) among a torus (not convex), a ball inside a closed box and an open floor, with
+    the triangles of the closed meshes facing away from a light outside them skipped,
+    against every triangle tested by the reference's ray test (float64), for lights
+    outside every mesh, inside the box, and on its surface."""
+    from diffphong import shadows
+
+    from reference import _shadow_hits
+
+    rng = np.random.default_rng(3)
+    tv, tf = torus(major=0.6, minor=0.25, n_major=12, n_minor=6)
+    sv, sf = icosphere(1, radius=0.3, center=(0.0, 0.0, 1.6))
+    bv, bf = _cube(half=0.6, center=(0.0, 0.0, 1.6))
+    fv, ff = (np.asarray(a) for a in _floor(y=-0.5, size=4.0, cells=2))
+    parts = [(tv, tf), (sv, sf), (bv, bf), (fv, ff)]
+    vertices, faces, ranges, at, offset = [], [], [], 0, 0
+    for i, (v, f) in enumerate(parts):
+        vertices.append(np.asarray(v, float))
+        faces.append(np.asarray(f) + offset)
+        if i < 3:
+            assert shadows.is_closed(f)
+            ranges.append((at, at + len(f)))
+        at, offset = at + len(f), offset + len(v)
+    vertices, faces = np.concatenate(vertices), np.concatenate(faces).astype(np.int32)
+    tri = vertices[faces]
+    on_surface = tri[rng.integers(0, len(faces), 1500)]
+    w = rng.dirichlet(np.ones(3), 1500)
+    points = np.concatenate([rng.uniform([-1.5, -0.5, -1.0], [1.5, 1.5, 2.4], (2500, 3)),
+                             np.einsum("nk,nki->ni", w, on_surface)])
+    bias = 1e-4
+    occluded = jax.jit(lambda p, light: shadows.hard_occluded(
+        p, jnp.ones(len(p), bool), light, jnp.asarray(vertices, jnp.float32),
+        jnp.asarray(faces), jnp.float32(bias), (1 << 19, 1 << 10), tuple(ranges)))
+    for light in ([1.3, 2.6, 0.4], [0.1, 0.2, 1.7], [0.6, 0.0, 1.6]):
+        hit, (pairs, wide) = occluded(jnp.asarray(points, jnp.float32), jnp.asarray(light))
+        assert pairs <= 1 << 19 and wide <= 1 << 10
+        to_light = np.asarray(light) - points
+        d = np.linalg.norm(to_light, axis=-1)
+        reference = _shadow_hits(points, to_light / d[:, None], np.full(len(d), bias),
+                                 d - bias, tri).any(1)
+        assert 0.1 < reference.mean() < 0.9
+        assert np.sum(np.asarray(hit) != reference) <= 3, light
