@@ -151,16 +151,19 @@ def capacity_key(scene: Scene):
     return treedef, tuple(np.shape(x) for x in leaves)
 
 
-def grow_until_fits(call, caps: Capacities, k: int, key=None):
+def grow_until_fits(call, caps: Capacities, k: int, key=None, settle=None):
     """`call(caps) -> (out, stats)` with concrete stats (for a batch, the largest need of
     each field), called with capacities grown (`raster.capacities_for`) until nothing
-    overflows; returns (out, caps). The capacities that fit are kept under `key` in
-    `caches.CAPACITIES`. The one grow loop of render, rasterize and `fitting.fit_batch`."""
+    overflows; returns (out, caps). The capacities that fit (`settle(caps, stats)` where
+    given) are kept under `key` in `caches.CAPACITIES`. The one grow loop of render,
+    rasterize and `fitting.fit_batch`."""
     while True:
         out, stats = call(caps)
         # read on the host: small integers, and no eager comparison for JAX to compile
         stats = RasterStats(*(int(np.max(np.asarray(x))) for x in jax.device_get(stats)))
         if not bool(stats.overflow(caps)):
+            if settle is not None:
+                caps = settle(caps, stats)
             if key is not None:
                 CAPACITIES[key] = caps
             return out, caps
@@ -184,8 +187,13 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             stored = [c for c in programs.stored_capacities("render", scene)
                       if not bool(needs.overflow(c)) and c.tile == caps.tile]
             caps = min(stored, key=lambda c: (c.pairs, c.per_tile, c.clip), default=caps)
+    settle = None
     if scene.shadows is not None and not caps.shadow_pairs:
         caps = shadows.first_capacities(scene, caps)
+        if scene.raster.mode == "soft":  # a guess from the frame's size, settled once run
+            caps = caps._replace(shadow_slots=shadows.first_slots(scene))
+            settle = lambda c, stats: shadows.settled_slots(  # noqa: E731
+                c, stats.shadow_slots_needed)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
@@ -195,7 +203,7 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         out = jax.tree_util.tree_map(lambda x: eqx.error_if(x, flag, message)
                                      if eqx.is_inexact_array(x) else x, out)
         return out, caps
-    out, caps = grow_until_fits(lambda c: fn(scene, c), caps, k, key)
+    out, caps = grow_until_fits(lambda c: fn(scene, c), caps, k, key, settle)
     if scene.shadows is not None and scene.shadows.closed:
         # a trace of the structure whose faces are traced cannot tell a closed mesh: its
         # key is that of closed 0, with the capacities of every triangle binned

@@ -57,8 +57,12 @@ COVERAGE_LOGIT = math.log(1.0 / COVERAGE_MIN - 1.0)
 #: margin sqrt(width * logit) stays below 0.1 rad)
 MAX_WIDTH = 1e-3
 #: the soft pass's kept (point, triangle) pairs, over all points, when nothing has been
-#: counted yet
+#: counted yet: at least DEFAULT_SLOTS, and SLOTS_PER_POINT per fragment of the frame (the
+#: ball on the ground needs 1.4 a fragment at 64x64 and 1,282 faces, 3.2 at 256x256 and
+#: 20,482), so that a first render compiles once; `render` then keeps the capacity its
+#: need calls for where that is at most half the guess
 DEFAULT_SLOTS = 1 << 14
+SLOTS_PER_POINT = 8
 #: triangles boxed into more than BIG_TILES tiles (a ground plane under the light) are not
 #: binned: up to BIG_SLOTS of the largest are tested by every point instead (any others are
 #: binned as usual, so nothing overflows)

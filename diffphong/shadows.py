@@ -37,6 +37,7 @@ from jaxtyping import Array, Bool, Float
 
 from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable as shadows.*)
     BOUND_LEVELS, CHUNK, COVERAGE_LOGIT, COVERAGE_MIN, DEFAULT_SLOTS, GRID, MAX_WIDTH, SLACK,
+    SLOTS_PER_POINT,
     Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces, by_work, default_bias,
     distance_bounds, face_boxes, host_needs, is_closed, nearer, pair_count, point_tiles,
     points_setup, shadow_faces, soft_margin)
@@ -248,6 +249,23 @@ def with_capacities(scene, caps):
 
     return dataclasses.replace(scene, shadows=dataclasses.replace(
         scene.shadows, pairs=caps.shadow_pairs, wide=caps.shadow_wide, slots=caps.shadow_slots))
+
+
+def first_slots(scene) -> int:
+    """The first guess of the soft pass's (point, triangle) pairs of a scene's frame."""
+    from .raster import _quarter_octave
+
+    points = scene.sample_width * scene.sample_height * scene.raster.faces_per_pixel
+    return _quarter_octave(max(DEFAULT_SLOTS, SLOTS_PER_POINT * points))
+
+
+def settled_slots(caps, needed: int):
+    """`caps` with the soft pass's pairs sized for `needed` (with the rasterizer's headroom)
+    where that is at most half of them (a first guess that fitted), else as they are."""
+    from .raster import _quarter_octave
+
+    sized = _quarter_octave(int(needed * 1.25) + 1)
+    return caps._replace(shadow_slots=sized) if 2 * sized <= caps.shadow_slots else caps
 
 
 def first_capacities(scene, caps):

@@ -548,3 +548,39 @@ def test_skipping_far_sides_of_closed_meshes_keeps_every_shadow():
                                  d - bias, tri).any(1)
         assert 0.1 < reference.mean() < 0.9
         assert np.sum(np.asarray(hit) != reference) <= 3, light
+
+
+def test_first_guess_of_the_soft_pairs_and_its_settling():
+    """By hand: a 20 x 16 frame of 4 fragments a pixel, 2x2 supersampled, has 5,120
+    fragments: 8 a fragment is 40,960 (5 x 2^13, the quarter octave above); a render that
+    needed 10,000 settles to 12,501 -> 14,336 (7 x 2^11), at most half of 40,960; one that
+    needed 20,000 keeps the guess (25,001 -> 28,672 is more than half)."""
+    from diffphong import shadows
+
+    scene = type("Scene", (), {"sample_width": 40, "sample_height": 32,
+                               "raster": type("R", (), {"faces_per_pixel": 4})})
+    assert shadows.first_slots(scene) == 40960
+    caps = Capacities(1, 1, shadow_pairs=8, shadow_wide=1, shadow_slots=40960)
+    assert shadows.settled_slots(caps, 10000).shadow_slots == 14336
+    assert shadows.settled_slots(caps, 20000) == caps
+    tiny = type("Scene", (), {"sample_width": 2, "sample_height": 2,
+                              "raster": type("R", (), {"faces_per_pixel": 1})})
+    assert shadows.first_slots(tiny) == shadows.DEFAULT_SLOTS
+
+
+@pytest.mark.slow  # one soft shadow compile and a second at the settled size: ~30 s cold
+def test_first_soft_shadowed_render_compiles_once(tmp_path):
+    """The first render of a soft scene with shadows fits the guess (one trace), keeps the
+    settled capacities, and renders the same image with them."""
+    scene = _gradient_scene(tmp_path)
+    before = TRACE_COUNTS["render"]
+    image = np.asarray(diffphong.render(scene))
+    assert TRACE_COUNTS["render"] == before + 1
+    key = render_module.capacity_key(render_module.canonicalize(render_module.pad_scene(scene)))
+    settled = render_module.CAPACITIES[key]
+    from diffphong import shadows
+
+    assert settled.shadow_slots < shadows.first_slots(scene)
+    again = np.asarray(diffphong.render(scene))
+    assert TRACE_COUNTS["render"] == before + 2
+    np.testing.assert_allclose(again, image, rtol=0, atol=1e-6)
