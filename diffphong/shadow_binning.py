@@ -427,15 +427,10 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     tile = jnp.where(q < total, tile, num_tiles).astype(jnp.int32)
     # a tile is on one cube face and a triangle is there once: (tile, rank) pairs are unique
     tile, rank = _sort_tile_pairs(tile, item_rank[item], num_tiles, num_faces - 1)
-    # pairs per tile from the boxes (a 2-D difference array per cube face: four scatters of
-    # the items instead of one of the pairs), and where each tile's run starts
-    diff = jnp.zeros((6, grid + 1, grid + 1), jnp.int32)
-    one = ok.astype(jnp.int32)
-    for ty, tx, sign in ((ty0, tx0, 1), (ty0, tx1 + 1, -1), (ty1 + 1, tx0, -1),
-                         (ty1 + 1, tx1 + 1, 1)):
-        diff = diff.at[item_cube, ty, tx].add(sign * one)
-    needed = jnp.cumsum(jnp.cumsum(diff, 1), 2)[:, :grid, :grid].reshape(-1)
-    needed = jnp.concatenate([needed, jnp.zeros((1,), jnp.int32)])
+    # pairs per tile: a histogram of the sorted pairs' tiles (the padding's tile, past the
+    # last, counts none)
+    needed = jnp.zeros(num_tiles + 1, jnp.int32).at[tile].add(1, indices_are_sorted=True)
+    needed = needed.at[num_tiles].set(0)
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
     return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
                 needed=total, wide_needed=wide_needed, big_face=order[big],
