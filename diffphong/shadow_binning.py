@@ -77,6 +77,13 @@ BIG_SLOTS = 8
 #: the margin is narrow): a receiver's own neighbours, near it, come from the last level,
 #: of few triangles a tile
 SOFT_FRACTIONS = (0.0, 0.8, 0.95)
+#: the share of the (tile, triangle) pairs' and of the wide triangles' capacities that each
+#: soft binning has, as divisors; each level's need is reported times its divisor, so that
+#: the one capacity of each kind fits every level. A narrower margin leaves fewer triangles
+#: across cube faces (the ball on the ground at 256x256: 7,640, 2,244 and 841), but not
+#: always fewer pairs, whose tiles are finer (473,689, 207,888 and 106,363 there; 42,800,
+#: 92,318 and 244,523 among the large triangles of tests/test_soft_shadow_search.py)
+SOFT_SHARES = ((1, 1), (1, 4), (1, 8))
 
 
 def soft_levels(num_faces: int) -> tuple[tuple[float, float, int], ...]:
@@ -84,6 +91,11 @@ def soft_levels(num_faces: int) -> tuple[tuple[float, float, int], ...]:
     fine = FINE_GRID if num_faces <= 1 << 15 else GRID
     return tuple((f, (1.0 - f) / f if f else 1.0, grid)
                  for f, grid in zip(SOFT_FRACTIONS, (SOFT_GRID, GRID, fine)))
+
+
+def level_capacities(caps) -> tuple[tuple[int, int], ...]:
+    """The (pairs, wide) capacities of each soft binning, from the shared `caps`."""
+    return tuple((max(1, caps[0] // p), max(1, caps[1] // w)) for p, w in SOFT_SHARES)
 
 
 def grid_for(num_faces: int, soft: bool) -> int:
@@ -320,10 +332,11 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
     shadows skip the triangles `shadow_faces` drops (`closed_ranges`)."""
     soft = scene.raster.mode == "soft"
     margin = soft_margin(float(scene.shadows.width)) if soft else 0.0
-    binnings = [(margin * scale, grid) for _, scale, grid in soft_levels(faces.shape[0])] \
-        if soft else [(0.0, grid_for(faces.shape[0], False))]
+    binnings = [(margin * scale, grid, share) for (_, scale, grid), share in
+                zip(soft_levels(faces.shape[0]), SOFT_SHARES)] \
+        if soft else [(0.0, grid_for(faces.shape[0], False), (1, 1))]
     pairs = wide = 0
-    for light, (margin, grid) in itertools.product(scene.lights, binnings):
+    for light, (margin, grid, share) in itertools.product(scene.lights, binnings):
         position = np.asarray(light.position, np.float64)
         dirs = vertices[faces] - position
         keep = None if soft else shadow_faces(vertices[faces], position, closed_ranges, np)
@@ -342,7 +355,8 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
                                  per_face[near_first][wide_faces[near_first]]])
         big = ranked[ranked > BIG_TILES][:BIG_SLOTS]
         total = int(per_face.sum()) - int(big.sum())
-        pairs, wide = max(pairs, total), max(wide, int(np.sum(wide_faces)))
+        pairs = max(pairs, total * share[0])
+        wide = max(wide, int(np.sum(wide_faces)) * share[1])
     return pairs, wide
 
 

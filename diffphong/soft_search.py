@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, _dot, _unit, bin_faces, by_work,
-                             distance_bounds, nearer, point_tiles, points_setup, soft_levels,
-                             soft_margin)
+from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, SOFT_SHARES, _dot, _unit,
+                             bin_faces, by_work, distance_bounds, level_capacities, nearer,
+                             point_tiles, points_setup, soft_levels, soft_margin)
 from .soft_coverage import block_terms
 
 
@@ -96,19 +96,22 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     of directions around the triangle widened by the margin that the sharpening leaves at
     its nearest distance (the exact test follows, in `soft_visibility`). Not
     differentiated: every input is a constant here."""
-    capacity = caps[0]
     num_points = s_points.shape[0]
     margin = soft_margin(s_width)
     levels = soft_levels(s_tri.shape[0])
+    # each binning's own capacities (a share of `caps`), its pairs at `offsets` in `faces`
+    shares = level_capacities(caps)
+    offsets = np.cumsum([0] + [c for c, _ in shares[:-1]]).tolist()
     # each triangle of a point's tile from one binning: the level whose distance range (a
     # fraction of the point's distance from the light) holds its distance bound
     cut_of = lambda f: lambda d, limit: jnp.minimum(f * d, limit)  # noqa: E731
     bins, q_all, d, first, limit, valid, count = points_setup(
-        s_points, valid, s_light, s_tri, s_bias, margin, caps, True,
+        s_points, valid, s_light, s_tri, s_bias, margin, shares[0], True,
         upto=cut_of(levels[1][0]))
     all_bins, bases, ends, cuts = [bins], [first], [count], [jnp.zeros_like(d)]
     for i, (fraction, scale, grid) in enumerate(levels[1:], 1):
-        level = bin_faces(s_tri - s_light, margin * scale, capacity, caps[1], True, grid)
+        capacity, wide_capacity = shares[i]
+        level = bin_faces(s_tri - s_light, margin * scale, capacity, wide_capacity, True, grid)
         tile = point_tiles(q_all, grid)
         start_i = level.start[tile]
         in_tile = jnp.where(valid, level.count[tile], 0)
@@ -176,10 +179,10 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
 
         def one(carry):  # the j-th of the tile's triangles nearer than the point: those of
             j, state = carry  # the first level, then of the next, ...
-            slot = (len(levels) - 1) * capacity + jnp.minimum(base[-1] + j, capacity - 1)
+            at = lambda i: offsets[i] + jnp.minimum(base[i] + j, shares[i][0] - 1)  # noqa: E731
+            slot = at(len(levels) - 1)
             for i in range(len(levels) - 2, -1, -1):
-                slot = jnp.where(j < end[i], i * capacity + jnp.minimum(base[i] + j,
-                                                                        capacity - 1), slot)
+                slot = jnp.where(j < end[i], at(i), slot)
             return j + 1, keep(faces[slot], j < cnt, state)
 
         # the big triangles, which every point tests: exactly, for their cones (a ground
@@ -208,6 +211,6 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     _, (pair_point, pair_face, total) = jax.lax.while_loop(  # every chunk holding a valid point
         lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), state))
-    needs = (jnp.max(jnp.stack([b.needed for b in all_bins])),
-             jnp.max(jnp.stack([b.wide_needed for b in all_bins])))
+    needs = (jnp.max(jnp.stack([b.needed * p for b, (p, _) in zip(all_bins, SOFT_SHARES)])),
+             jnp.max(jnp.stack([b.wide_needed * w for b, (_, w) in zip(all_bins, SOFT_SHARES)])))
     return pair_point, pair_face, total, d, needs
