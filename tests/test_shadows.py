@@ -572,7 +572,10 @@ def test_first_guess_of_the_soft_pairs_and_its_settling():
 def test_first_soft_shadowed_render_compiles_once(tmp_path):
     """The first render of a soft scene with shadows fits the guess (one trace), keeps the
     settled capacities, and renders the same image with them."""
+    from diffphong.caches import clear_caches
+
     scene = _gradient_scene(tmp_path)
+    clear_caches(jax_caches=True)  # as in a new process (no test before has this program)
     before = TRACE_COUNTS["render"]
     image = np.asarray(diffphong.render(scene))
     assert TRACE_COUNTS["render"] == before + 1
