@@ -176,6 +176,7 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     scene = shadows.with_closed(canonicalize(pad_scene(scene)))
     key = capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
+    known = capacities is not None or key in CAPACITIES
     caps = capacities or CAPACITIES.get(key)
     if caps is None and _is_traced(scene):  # nothing to count: a guess (overflow: an error)
         caps = default_capacities(3 * scene.num_faces, k, True,
@@ -186,14 +187,18 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         if fn is _render_program:  # a stored program of the class that fits: no compile
             stored = [c for c in programs.stored_capacities("render", scene)
                       if not bool(needs.overflow(c)) and c.tile == caps.tile]
-            caps = min(stored, key=lambda c: (c.pairs, c.per_tile, c.clip), default=caps)
-    settle = None
+            caps = min(stored, key=lambda c: (c.pairs, c.per_tile, c.clip, c.shadow_slots),
+                       default=caps)
     if scene.shadows is not None and not caps.shadow_pairs:
         caps = shadows.first_capacities(scene, caps)
-        if scene.raster.mode == "soft":  # a guess from the frame's size, settled once run
+        if scene.raster.mode == "soft":  # a guess from the frame's size
             caps = caps._replace(shadow_slots=shadows.first_slots(scene))
-            settle = lambda c, stats: shadows.settled_slots(  # noqa: E731
-                c, stats.shadow_slots_needed)
+    settle = None
+    if scene.shadows is not None and scene.raster.mode == "soft" and not known:
+        # the first render of the structure here (a guess, or a stored program's): the
+        # soft pairs it keeps are those its need calls for, where at most half of these
+        settle = lambda c, stats: shadows.settled_slots(  # noqa: E731
+            c, stats.shadow_slots_needed)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
         message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
