@@ -167,8 +167,10 @@ def with_closed(scene, mask: int | None = None):
     `mask` where given. Scenes without hard shadows, or with traced faces and no `mask`,
     are returned as they are."""
     import dataclasses
+    import weakref
 
     from .caches import CLOSED, PADDED_MAX
+    from .sizes import _immutable
 
     if scene.shadows is None or scene.raster.mode == "soft":
         return scene
@@ -180,24 +182,18 @@ def with_closed(scene, mask: int | None = None):
         return scene
     mask = 0
     for i, f in enumerate(faces):
+        if not _immutable(f):  # an array that may change: checked each time
+            mask |= int(is_closed(np.asarray(f))) << i
+            continue
         hit = CLOSED.get(id(f))
         if hit is None or hit[0]() is not f:
             if len(CLOSED) >= PADDED_MAX:
                 CLOSED.pop(next(iter(CLOSED)))
-            hit = CLOSED[id(f)] = (_ref(f), is_closed(np.asarray(f)))
+            hit = CLOSED[id(f)] = (weakref.ref(f), is_closed(np.asarray(f)))
         mask |= int(hit[1]) << i
     if mask == scene.shadows.closed:
         return scene
     return dataclasses.replace(scene, shadows=dataclasses.replace(scene.shadows, closed=mask))
-
-
-def _ref(x):
-    import weakref
-
-    try:
-        return weakref.ref(x)
-    except TypeError:  # a NumPy array may not be weakly referenced: keep it
-        return lambda: x
 
 
 def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."],
