@@ -213,8 +213,9 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         # a trace of the structure whose faces are traced cannot tell a closed mesh: its
         # key is that of closed 0, with the capacities of every triangle binned
         plain = shadows.with_closed(scene, 0)
-        if capacity_key(plain) not in CAPACITIES:
-            CAPACITIES[capacity_key(plain)] = shadows.first_capacities(
+        plain_key = capacity_key(plain)
+        if plain_key not in CAPACITIES:
+            CAPACITIES[plain_key] = shadows.first_capacities(
                 plain, caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0))
     return out, caps
 

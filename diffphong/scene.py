@@ -159,7 +159,7 @@ class Shadows(eqx.Module):
     shadow binning (0: not sized; `render` sizes them with the rasterizer's capacities).
     `closed` (static, set by `render` for hard shadows of concrete meshes): bit i where
     object i's mesh is closed, whose triangles facing away from a light outside it the
-    shadow rays need not test (`shadows.shadow_faces`)."""
+    shadow rays need not test (`closed_meshes.shadow_faces`)."""
     bias: Float[Array, ""]
     width: Float[Array, ""]
     pairs: int = eqx.field(static=True, default=0)

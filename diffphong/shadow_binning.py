@@ -1,8 +1,8 @@
 """The light's view of the shadow rays (diffphong/shadows.py): a cube map of GRID x GRID
 tiles a face around each point light, every triangle boxed into the tiles it can shadow
-(`face_boxes`, `bin_faces`, with the camera's sort-based binning), points into their tile
-(`point_tiles`, `points_setup`) and ordered by their work (`by_work`), and the host-side
-count of what the binning needs (`host_needs`)."""
+(`face_boxes`, `bin_faces`, with the camera's sort-based binning), and the host-side count
+of what the binning needs (`host_needs`). The points' side is diffphong/shadow_points.py;
+which triangles of closed meshes a light needs, diffphong/closed_meshes.py."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import itertools
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .numerics import safe_normalize
+from .closed_meshes import shadow_faces
 from .raster import _sort_pairs
+
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -203,53 +203,6 @@ def face_boxes(dirs, margin, xp=jnp, grid=GRID, soft=False):
             any_ok)  # each (6, F)
 
 
-def is_closed(faces) -> bool:
-    """Whether the non-degenerate faces (F, 3) form closed surfaces, consistently oriented:
-    each directed edge appears once and its reverse once (host, NumPy)."""
-    f = np.asarray(faces, np.int64).reshape(-1, 3)
-    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
-    if f.shape[0] < 4:
-        return False
-    a, b = f.reshape(-1), np.roll(f, -1, axis=1).reshape(-1)  # edges x->y, y->z, z->x
-    n = int(f.max()) + 1
-    edges, reverse = np.sort(a * n + b), np.sort(b * n + a)
-    return bool(np.all(edges[1:] != edges[:-1]) and np.array_equal(edges, reverse))
-
-
-def shadow_faces(tri, light, closed_ranges, xp=jnp):
-    """Which triangles (world corners `tri` (F, 3, 3)) the hard shadow rays of a point light
-    need to test: all but those of a closed object (`closed_ranges`: (start, end) of its
-    faces, `is_closed`) that face away from a light outside it. A segment from any point to
-    a light outside a closed surface that meets the surface leaves it last through a
-    triangle facing the light, which stays. The light is outside where the winding number of
-    the surface around it (the sum of its triangles' solid angles over 4 pi: 0 outside, +-1
-    inside) is below 1/4; the surface's orientation is the sign of its volume; a triangle
-    faces away where N . (light - corner) < -1e-6 |N| |light - corner|. None for no range."""
-    if not closed_ranges:
-        return None
-    pieces, at = [], 0
-    for start, end in closed_ranges:
-        if start > at:
-            pieces.append(xp.ones(start - at, bool))
-        t = tri[start:end] - light
-        a, b, c = t[:, 0], t[:, 1], t[:, 2]
-        det = xp.sum(a * xp.cross(b, c), -1)  # 6 x the signed volume of (light, a, b, c)
-        la, lb, lc = (xp.sqrt(xp.sum(w * w, -1)) for w in (a, b, c))
-        den = la * lb * lc + xp.sum(a * b, -1) * lc + xp.sum(a * c, -1) * lb \
-            + xp.sum(b * c, -1) * la
-        solid = xp.where(det != 0, 2.0 * xp.arctan2(det, den), 0.0)  # Van Oosterom-Strackee
-        outside = xp.abs(xp.sum(solid) / (4.0 * np.pi)) < 0.25
-        volume = xp.sum(det)
-        normal = xp.cross(b - a, c - a)
-        facing = -xp.sum(normal * a, -1) * xp.sign(volume)
-        scale = xp.sqrt(xp.sum(normal * normal, -1)) * la
-        pieces.append(~(outside & (volume != 0) & (facing < -1e-6 * scale)))
-        at = end
-    if at < tri.shape[0]:
-        pieces.append(xp.ones(tri.shape[0] - at, bool))
-    return xp.concatenate(pieces)
-
-
 def _tile(w, ok, xp, grid=GRID):
     return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (grid / 2.0)), 0,
                    grid - 1).astype(np.int32)
@@ -263,19 +216,6 @@ def _major_face(q, xp):
                     xp.where(a[..., 1] >= a[..., 2], 1, 2))
     major = xp.take_along_axis(q, axis[..., None], -1)[..., 0]
     return (2 * axis + (major < 0)).astype(np.int32)
-
-
-def point_tiles(q: Array, grid: int = GRID) -> Array:
-    """The tile of each direction q (N, 3) from the light: its cube face and the tile of
-    (u, v) on it."""
-    face = _major_face(q, jnp)
-    frame = jnp.take_along_axis(q, jnp.asarray(_FRAME_AXES)[face], -1) * \
-        jnp.asarray(_FRAME_SIGNS, q.dtype)[face]
-    z = frame[:, 2]
-    safe = jnp.where(z > 0, z, 1.0)
-    ok = jnp.ones(z.shape, bool)
-    tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp, grid)
-    return (face * grid + tile(frame[:, 1])) * grid + tile(frame[:, 0])
 
 
 def _fast_boxes(dirs, margin, xp, grid=GRID, soft=False):
@@ -449,58 +389,3 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
                 needed=total, wide_needed=wide_needed, big_face=order[big],
                 big_bound=bound[big], big_used=big_used)
-
-
-# ----------------------------------------------------------------------------- points
-
-
-def by_work(counts: Array):
-    """Points ordered by their count of candidates, busiest first, padded to whole chunks,
-    and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""
-    n = counts.shape[0]
-    chunks = -(-n // CHUNK)
-    top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
-    _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
-                           top, n - 1)
-    pad = chunks * CHUNK - n
-    order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
-    work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
-    return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
-
-
-def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None,
-                 keep=None):
-    """What both loops need: the bins, each point's direction q and distance d from the
-    light, its tile's start, the distance within which a triangle may shade it, which points
-    are tested at all, each point's count of candidates: its tile's triangles nearer than
-    that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
-    for the loops test no others; only the triangles `keep` keeps are binned, where given."""
-    capacity, wide_capacity = caps
-    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft, keep=keep)
-    q = points - light_position
-    d = jnp.sqrt(jnp.sum(q * q, -1))
-    tile = point_tiles(q, grid_for(tri.shape[0], soft))
-    limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
-    first = bins.start[tile]
-    valid = valid & (d > 2 * bias)
-    counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0),
-                    limit if upto is None else upto(d, limit), capacity)
-    return bins, q, d, first, limit, valid, counts
-
-
-def nearer(bins, first, counts, limit, capacity):
-    """Per point, how many of its tile's triangles (a run of `counts` from `first`, bounds
-    ascending) have a distance bound below `limit`: a branchless binary search in the run,
-    one power of two a step, from the largest below the longest run."""
-    top = jnp.maximum(jnp.max(counts, initial=0), 1).astype(jnp.int32)
-
-    def step(state):
-        k, lo = state
-        probe = lo + jnp.left_shift(jnp.int32(1), k)
-        below = bins.bound[jnp.minimum(first + probe - 1, capacity - 1)] < limit
-        return k - 1, jnp.where((probe <= counts) & below, probe, lo)
-
-    _, lo = jax.lax.while_loop(lambda s: s[0] >= 0, step,
-                               (31 - jax.lax.clz(top), jnp.zeros_like(counts)))
-    return lo
-

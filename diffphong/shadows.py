@@ -35,12 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .closed_meshes import (  # noqa: F401 (reachable as shadows.*)
+    closed_ranges, is_closed, shadow_faces, with_closed)
 from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable as shadows.*)
     BOUND_LEVELS, CHUNK, COVERAGE_LOGIT, COVERAGE_MIN, DEFAULT_SLOTS, GRID, MAX_WIDTH, SLACK,
-    SLOTS_PER_POINT,
-    Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces, by_work, default_bias,
-    distance_bounds, face_boxes, host_needs, is_closed, nearer, pair_count, point_tiles,
-    points_setup, shadow_faces, soft_margin)
+    SLOTS_PER_POINT, Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces,
+    default_bias, distance_bounds, face_boxes, host_needs, pair_count, soft_margin)
+from .shadow_points import by_work, nearer, point_tiles, points_setup  # noqa: F401
 from .soft_coverage import coverage_terms, sharpening  # noqa: F401
 from .soft_shadows import soft_visibility  # noqa: F401
 
@@ -148,52 +149,6 @@ def _capacities(scene, num_faces: int) -> tuple[int, int, int]:
     if shadows.pairs:
         return shadows.pairs, shadows.wide, shadows.slots
     return default_capacities(num_faces) + (DEFAULT_SLOTS,)
-
-
-def closed_ranges(scene) -> tuple[tuple[int, int], ...]:
-    """(start, end) among the scene's faces of each object that `Shadows.closed` marks."""
-    ranges, at = [], 0
-    for i, obj in enumerate(scene.objects):
-        n = obj.mesh.faces.shape[-2]
-        if scene.shadows.closed >> i & 1:
-            ranges.append((at, at + n))
-        at += n
-    return tuple(ranges)
-
-
-def with_closed(scene, mask: int | None = None):
-    """`scene` with `Shadows.closed` set for hard shadows of concrete faces: bit i where
-    object i's mesh is closed (`is_closed`, kept per face array in `caches.CLOSED`), or to
-    `mask` where given. Scenes without hard shadows, or with traced faces and no `mask`,
-    are returned as they are."""
-    import dataclasses
-    import weakref
-
-    from .caches import CLOSED, PADDED_MAX
-    from .sizes import _immutable
-
-    if scene.shadows is None or scene.raster.mode == "soft":
-        return scene
-    if mask is not None:
-        return dataclasses.replace(scene, shadows=dataclasses.replace(scene.shadows,
-                                                                      closed=mask))
-    faces = [o.mesh.faces for o in scene.objects]
-    if any(isinstance(f, jax.core.Tracer) for f in faces):
-        return scene
-    mask = 0
-    for i, f in enumerate(faces):
-        if not _immutable(f):  # an array that may change: checked each time
-            mask |= int(is_closed(np.asarray(f))) << i
-            continue
-        hit = CLOSED.get(id(f))
-        if hit is None or hit[0]() is not f:
-            if len(CLOSED) >= PADDED_MAX:
-                CLOSED.pop(next(iter(CLOSED)))
-            hit = CLOSED[id(f)] = (weakref.ref(f), is_closed(np.asarray(f)))
-        mask |= int(hit[1]) << i
-    if mask == scene.shadows.closed:
-        return scene
-    return dataclasses.replace(scene, shadows=dataclasses.replace(scene.shadows, closed=mask))
 
 
 def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."],

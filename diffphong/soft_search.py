@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, SOFT_SHARES, _dot, _unit,
-                             bin_faces, by_work, distance_bounds, level_capacities, nearer,
-                             point_tiles, points_setup, soft_levels, soft_margin)
+                             bin_faces, distance_bounds, level_capacities, soft_levels,
+                             soft_margin)
+from .shadow_points import by_work, nearer, point_tiles, points_setup
 from .soft_coverage import block_terms
 
 

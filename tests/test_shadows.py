@@ -479,7 +479,7 @@ def test_closed_meshes_and_the_triangles_shadow_rays_skip():
     A light at (3, 0, 0) sees only the 2 triangles of the x = 1 side facing it, whatever the
     cube's orientation; from inside (the origin) or on its surface (1, 0, 0) none is
     skipped; an open mesh's never are."""
-    from diffphong import shadow_binning as sb
+    from diffphong import closed_meshes as sb
 
     vertices, faces = _cube()
     assert [q[0] for q in _cube()[1][::2]] == [0, 4, 0, 2, 0, 1]

@@ -1,0 +1,79 @@
+"""The shadow rays' side of the light's view (diffphong/shadows.py): each point's tile
+(`point_tiles`), what both shadow loops need of a point (`points_setup`: its direction and
+distance, its tile's run of triangles and how many of them are nearer than it, `nearer`),
+and the points ordered by that work (`by_work`)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .raster import _sort_pairs
+from .shadow_binning import (CHUNK, GRID, _FRAME_AXES, _FRAME_SIGNS, _major_face, _tile,
+                             bin_faces, grid_for)
+
+
+def point_tiles(q: Array, grid: int = GRID) -> Array:
+    """The tile of each direction q (N, 3) from the light: its cube face and the tile of
+    (u, v) on it."""
+    face = _major_face(q, jnp)
+    frame = jnp.take_along_axis(q, jnp.asarray(_FRAME_AXES)[face], -1) * \
+        jnp.asarray(_FRAME_SIGNS, q.dtype)[face]
+    z = frame[:, 2]
+    safe = jnp.where(z > 0, z, 1.0)
+    ok = jnp.ones(z.shape, bool)
+    tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp, grid)
+    return (face * grid + tile(frame[:, 1])) * grid + tile(frame[:, 0])
+
+
+
+def by_work(counts: Array):
+    """Points ordered by their count of candidates, busiest first, padded to whole chunks,
+    and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""
+    n = counts.shape[0]
+    chunks = -(-n // CHUNK)
+    top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
+    _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
+                           top, n - 1)
+    pad = chunks * CHUNK - n
+    order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
+    work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
+    return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
+
+
+def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None,
+                 keep=None):
+    """What both loops need: the bins, each point's direction q and distance d from the
+    light, its tile's start, the distance within which a triangle may shade it, which points
+    are tested at all, each point's count of candidates: its tile's triangles nearer than
+    that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
+    for the loops test no others; only the triangles `keep` keeps are binned, where given."""
+    capacity, wide_capacity = caps
+    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft, keep=keep)
+    q = points - light_position
+    d = jnp.sqrt(jnp.sum(q * q, -1))
+    tile = point_tiles(q, grid_for(tri.shape[0], soft))
+    limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
+    first = bins.start[tile]
+    valid = valid & (d > 2 * bias)
+    counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0),
+                    limit if upto is None else upto(d, limit), capacity)
+    return bins, q, d, first, limit, valid, counts
+
+
+def nearer(bins, first, counts, limit, capacity):
+    """Per point, how many of its tile's triangles (a run of `counts` from `first`, bounds
+    ascending) have a distance bound below `limit`: a branchless binary search in the run,
+    one power of two a step, from the largest below the longest run."""
+    top = jnp.maximum(jnp.max(counts, initial=0), 1).astype(jnp.int32)
+
+    def step(state):
+        k, lo = state
+        probe = lo + jnp.left_shift(jnp.int32(1), k)
+        below = bins.bound[jnp.minimum(first + probe - 1, capacity - 1)] < limit
+        return k - 1, jnp.where((probe <= counts) & below, probe, lo)
+
+    _, lo = jax.lax.while_loop(lambda s: s[0] >= 0, step,
+                               (31 - jax.lax.clz(top), jnp.zeros_like(counts)))
+    return lo
