@@ -58,7 +58,8 @@ class Capacities(NamedTuple):
     face is one piece and clipping is skipped; a crossing face is reported as an overflow).
     `shadow_pairs`, `shadow_wide` and `shadow_slots` are the shadow binning's (pairs,
     triangles not inside one cube face, soft (point, occluder) pairs: diffphong/shadows.py; 0
-    without shadows)."""
+    without shadows; the soft search's nearer binnings get 1/4 and 1/8 of `shadow_wide`:
+    `shadow_binning.SOFT_SHARES`)."""
     pairs: int
     per_tile: int
     tile: int = TILE

@@ -253,7 +253,9 @@ def test_cases_are_what_they_claim(results):
 # ----------------------------------------------------------------------------- shadows
 
 
-SHADOW_CAPS = Capacities(pairs=8192, per_tile=512, shadow_pairs=1 << 18, shadow_wide=256,
+# the soft search's nearer binnings report their wide triangles times 4 and 8 (SOFT_SHARES):
+# the light inside the sphere needs 872 (the padded scene)
+SHADOW_CAPS = Capacities(pairs=8192, per_tile=512, shadow_pairs=1 << 18, shadow_wide=1024,
                          shadow_slots=1 << 14)
 
 
