@@ -157,12 +157,11 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
         dist = d[ids]
         t_lo, t_hi = s_bias * (1.0 - PRE_SLACK), dist - s_bias * (1.0 - PRE_SLACK)
 
-        def append(face, take, state):
-            pair_point, pair_face, total = state
+        def append(face, take, state):  # one scatter of (point, triangle) rows
+            pairs, total = state
             rank, taken = _ranks(take)
             at = jnp.where(take & (total + rank < slots), total + rank, slots)
-            return (pair_point.at[at].set(ids, mode="drop"),
-                    pair_face.at[at].set(face, mode="drop"), total + taken)
+            return pairs.at[at].set(jnp.stack([ids, face], 1), mode="drop"), total + taken
 
         def keep(face, live, state):  # appends the lanes whose triangle passes
             row = list(table[face].T)
@@ -207,11 +206,11 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
                                       (jnp.int32(0), state))
         return state
 
-    state = (jnp.full(slots, num_points, jnp.int32), jnp.zeros(slots, jnp.int32), jnp.int32(0))
+    state = (jnp.broadcast_to(jnp.array([num_points, 0], jnp.int32), (slots, 2)), jnp.int32(0))
     last = chunk_max.shape[0] - 1
-    _, (pair_point, pair_face, total) = jax.lax.while_loop(  # every chunk holding a valid point
+    _, (pairs, total) = jax.lax.while_loop(  # every chunk holding a valid point
         lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), state))
     needs = (jnp.max(jnp.stack([b.needed * p for b, (p, _) in zip(all_bins, SOFT_SHARES)])),
              jnp.max(jnp.stack([b.wide_needed * w for b, (_, w) in zip(all_bins, SOFT_SHARES)])))
-    return pair_point, pair_face, total, d, needs
+    return pairs[:, 0], pairs[:, 1], total, d, needs
