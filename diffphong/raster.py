@@ -59,7 +59,8 @@ class Capacities(NamedTuple):
     `shadow_pairs`, `shadow_wide` and `shadow_slots` are the shadow binning's (pairs,
     triangles not inside one cube face, soft (point, occluder) pairs: diffphong/shadows.py; 0
     without shadows; the soft search's nearer binnings get 1/4 and 1/8 of `shadow_wide`:
-    `shadow_binning.SOFT_SHARES`)."""
+    `shadow_binning.SOFT_SHARES`), `shadow_near` the pairs of those nearer binnings (0:
+    `shadow_pairs`)."""
     pairs: int
     per_tile: int
     tile: int = TILE
@@ -67,6 +68,7 @@ class Capacities(NamedTuple):
     shadow_pairs: int = 0
     shadow_wide: int = 0
     shadow_slots: int = 0
+    shadow_near: int = 0
 
 
 class RasterStats(NamedTuple):
@@ -78,13 +80,15 @@ class RasterStats(NamedTuple):
     shadow_pairs_needed: Array | int = 0
     shadow_wide_needed: Array | int = 0
     shadow_slots_needed: Array | int = 0
+    shadow_near_needed: Array | int = 0
 
     def overflow(self, caps: Capacities) -> Array:
         over = (self.pairs_needed > caps.pairs) | (self.per_tile_needed > caps.per_tile)
         if caps.shadow_pairs:
             over = over | (self.shadow_pairs_needed > caps.shadow_pairs) \
                 | (self.shadow_wide_needed > caps.shadow_wide) \
-                | (self.shadow_slots_needed > caps.shadow_slots)
+                | (self.shadow_slots_needed > caps.shadow_slots) \
+                | (self.shadow_near_needed > (caps.shadow_near or caps.shadow_pairs))
         return over if caps.clip else over | (self.crossing > 0)
 
 
@@ -420,11 +424,12 @@ def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
     clip = caps.clip or bool(int(stats.crossing) > 0)
     shadow = caps[4:]
     if caps.shadow_pairs:  # grown as the rasterizer's
-        pairs_needed = int(int(stats.shadow_pairs_needed) * 1.25) + 1
-        shadow = (max(caps.shadow_pairs, _quarter_octave(pairs_needed)),
+        grown = lambda n: _quarter_octave(int(int(n) * 1.25) + 1)  # noqa: E731
+        near = int(stats.shadow_near_needed)
+        shadow = (max(caps.shadow_pairs, grown(stats.shadow_pairs_needed)),
                   max(caps.shadow_wide, _pow2(int(int(stats.shadow_wide_needed) * 1.25) + 1)),
-                  max(caps.shadow_slots,
-                      _quarter_octave(int(int(stats.shadow_slots_needed) * 1.25) + 1)))
+                  max(caps.shadow_slots, grown(stats.shadow_slots_needed)),
+                  max(caps.shadow_near, grown(near)) if near else caps.shadow_near)
     return Capacities(pairs, per_tile, caps.tile, clip, *shadow)
 
 

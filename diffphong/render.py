@@ -94,9 +94,9 @@ def render_with_capacities(scene: Scene, caps: Capacities):
     fragments, stats = rasterize_geometry(scene, geometry, caps)
     if scene.shadows is not None:  # the shadow binning's needs join the rasterizer's
         scene = shadows.with_capacities(scene, caps)
-        colours, (pairs, wide, slots) = shade_with_needs(scene, geometry, fragments)
+        colours, (pairs, wide, slots, near) = shade_with_needs(scene, geometry, fragments)
         stats = stats._replace(shadow_pairs_needed=pairs, shadow_wide_needed=wide,
-                               shadow_slots_needed=slots)
+                               shadow_slots_needed=slots, shadow_near_needed=near)
         return _blend(scene, fragments, colours), stats
     return shade_and_blend(scene, geometry, fragments), stats
 
@@ -216,7 +216,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
         plain_key = capacity_key(plain)
         if plain_key not in CAPACITIES:
             CAPACITIES[plain_key] = shadows.first_capacities(
-                plain, caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0))
+                plain, caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0,
+                                     shadow_near=0))
     return out, caps
 
 
@@ -241,7 +242,8 @@ def reserve_capacities(scene: Scene, factor: float = 2.0) -> Capacities:
     caps = caps._replace(pairs=max(caps.pairs, grown(caps.pairs)),
                          per_tile=max(caps.per_tile, grown(caps.per_tile)),
                          shadow_pairs=grown(caps.shadow_pairs) if caps.shadow_pairs else 0,
-                         shadow_wide=grown(caps.shadow_wide) if caps.shadow_wide else 0)
+                         shadow_wide=grown(caps.shadow_wide) if caps.shadow_wide else 0,
+                         shadow_near=grown(caps.shadow_near) if caps.shadow_near else 0)
     CAPACITIES[key] = RESERVED[key] = caps
     return caps
 
@@ -277,7 +279,8 @@ def reserve_shadow_capacities(scene: Scene, factor: float = 2.0) -> Scene:
     grown = lambda n: 1 << max(0, int(n * factor - 1).bit_length())
     return shadows.with_capacities(scene, caps._replace(
         shadow_pairs=grown(caps.shadow_pairs), shadow_wide=grown(caps.shadow_wide),
-        shadow_slots=grown(caps.shadow_slots)))
+        shadow_slots=grown(caps.shadow_slots),
+        shadow_near=grown(caps.shadow_near) if caps.shadow_near else 0))
 
 
 def shadow_visibility(scene: Scene, geometry: Geometry, points: Array,

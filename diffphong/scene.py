@@ -156,7 +156,8 @@ class Shadows(eqx.Module):
     """Shadows (SCENE_FORMAT.md): `bias` (world units) keeps a shadow ray from meeting its own
     surface; `width` is the soft-shadow width (soft mode only, docs/SCENE_FORMAT.md has the
     formula). Both are leaves. `pairs`, `wide` and `slots` are the static capacities of the
-    shadow binning (0: not sized; `render` sizes them with the rasterizer's capacities).
+    shadow binning (0: not sized; `render` sizes them with the rasterizer's capacities), and
+    `near` the pairs of the soft search's nearer binnings (0: `pairs`).
     `closed` (static, set by `render` for hard shadows of concrete meshes): bit i where
     object i's mesh is closed, whose triangles facing away from a light outside it the
     shadow rays need not test (`closed_meshes.shadow_faces`)."""
@@ -165,6 +166,7 @@ class Shadows(eqx.Module):
     pairs: int = eqx.field(static=True, default=0)
     wide: int = eqx.field(static=True, default=0)
     slots: int = eqx.field(static=True, default=0)
+    near: int = eqx.field(static=True, default=0)
     closed: int = eqx.field(static=True, default=0)
 
 

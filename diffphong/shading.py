@@ -193,7 +193,7 @@ def _shaded(scene: Scene, geometry: Geometry, points: Array, normals: Array, obj
 
 def shade_with_needs(scene: Scene, geometry: Geometry, fragments: Fragments):
     """Colour of every fragment by the scene's shading mode (invalid fragments: arbitrary),
-    and what the shadow binning needed ((pairs, slots); None without shadows)."""
+    and what the shadow binning needed ((pairs, wide, slots, near); None without shadows)."""
     corners = geometry.faces[fragments.face]  # (H, W, K, 3)
     obj = geometry.face_object[fragments.face]
     b = fragments.bary[..., None]

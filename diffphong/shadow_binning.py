@@ -77,13 +77,14 @@ BIG_SLOTS = 8
 #: the margin is narrow): a receiver's own neighbours, near it, come from the last level,
 #: of few triangles a tile
 SOFT_FRACTIONS = (0.0, 0.8, 0.95)
-#: the share of the (tile, triangle) pairs' and of the wide triangles' capacities that each
-#: soft binning has, as divisors; each level's need is reported times its divisor, so that
-#: the one capacity of each kind fits every level. A narrower margin leaves fewer triangles
-#: across cube faces (the ball on the ground at 256x256: 7,640, 2,244 and 841), but not
-#: always fewer pairs, whose tiles are finer (473,689, 207,888 and 106,363 there; 42,800,
-#: 92,318 and 244,523 among the large triangles of tests/test_soft_shadow_search.py)
-SOFT_SHARES = ((1, 1), (1, 4), (1, 8))
+#: the share of the wide triangles' capacity that each soft binning has, as divisors; each
+#: level's need is reported times its divisor, so that the one capacity fits every level (a
+#: narrower margin leaves fewer triangles across cube faces: the ball on the ground at
+#: 256x256, 7,640, 2,244 and 841). The pairs, whose tiles are finer at the nearer levels, are
+#: not always fewer there (473,689, 207,888 and 106,363 on that ball; 42,800, 92,318 and
+#: 244,523 among the large triangles of tests/test_soft_shadow_search.py): the first level
+#: has the `pairs` capacity, the nearer ones share their own (`near`)
+SOFT_SHARES = (1, 4, 8)
 
 
 def soft_levels(num_faces: int) -> tuple[tuple[float, float, int], ...]:
@@ -94,8 +95,11 @@ def soft_levels(num_faces: int) -> tuple[tuple[float, float, int], ...]:
 
 
 def level_capacities(caps) -> tuple[tuple[int, int], ...]:
-    """The (pairs, wide) capacities of each soft binning, from the shared `caps`."""
-    return tuple((max(1, caps[0] // p), max(1, caps[1] // w)) for p, w in SOFT_SHARES)
+    """The (pairs, wide) capacities of each soft binning, from `caps` = (pairs, wide,
+    near): the first level's pairs, then the nearer levels' (`near`; 0: `pairs`)."""
+    near = caps[2] or caps[0]
+    return tuple((caps[0] if i == 0 else near, max(1, caps[1] // w))
+                 for i, w in enumerate(SOFT_SHARES))
 
 
 def grid_for(num_faces: int, soft: bool) -> int:
@@ -266,17 +270,18 @@ def soft_margin(width):
 
 
 def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
-               closed_ranges: tuple = ()) -> tuple[int, int]:
-    """The (tile, triangle) pairs and the wide triangles (not inside one cube face) that the
-    lights of a concrete scene need, the largest over its lights (NumPy float64); hard
-    shadows skip the triangles `shadow_faces` drops (`closed_ranges`)."""
+               closed_ranges: tuple = ()) -> tuple[int, int, int]:
+    """The (tile, triangle) pairs, the wide triangles (not inside one cube face) and the
+    pairs of the soft search's nearer binnings (0 for hard shadows) that the lights of a
+    concrete scene need, the largest over its lights (NumPy float64); hard shadows skip the
+    triangles `shadow_faces` drops (`closed_ranges`)."""
     soft = scene.raster.mode == "soft"
     margin = soft_margin(float(scene.shadows.width)) if soft else 0.0
-    binnings = [(margin * scale, grid, share) for (_, scale, grid), share in
-                zip(soft_levels(faces.shape[0]), SOFT_SHARES)] \
-        if soft else [(0.0, grid_for(faces.shape[0], False), (1, 1))]
-    pairs = wide = 0
-    for light, (margin, grid, share) in itertools.product(scene.lights, binnings):
+    binnings = [(margin * scale, grid, (i, share)) for i, ((_, scale, grid), share) in
+                enumerate(zip(soft_levels(faces.shape[0]), SOFT_SHARES))] \
+        if soft else [(0.0, grid_for(faces.shape[0], False), (0, 1))]
+    pairs = wide = near = 0
+    for light, (margin, grid, (nearer, share)) in itertools.product(scene.lights, binnings):
         position = np.asarray(light.position, np.float64)
         dirs = vertices[faces] - position
         keep = None if soft else shadow_faces(vertices[faces], position, closed_ranges, np)
@@ -295,9 +300,12 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
                                  per_face[near_first][wide_faces[near_first]]])
         big = ranked[ranked > BIG_TILES][:BIG_SLOTS]
         total = int(per_face.sum()) - int(big.sum())
-        pairs = max(pairs, total * share[0])
-        wide = max(wide, int(np.sum(wide_faces)) * share[1])
-    return pairs, wide
+        if nearer:  # the second binning or a later one
+            near = max(near, total)
+        else:
+            pairs = max(pairs, total)
+        wide = max(wide, int(np.sum(wide_faces)) * share)
+    return pairs, wide, near
 
 
 def _sort_tile_pairs(tile: Array, rank: Array, tile_max: int, rank_max: int):

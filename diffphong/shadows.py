@@ -144,26 +144,27 @@ def default_capacities(num_faces: int) -> tuple[int, int]:
     return pairs, 1 << max(6, int(num_faces // 8).bit_length())
 
 
-def _capacities(scene, num_faces: int) -> tuple[int, int, int]:
+def _capacities(scene, num_faces: int) -> tuple[int, int, int, int]:
+    """(pairs, wide, slots, near) of a scene's shadow binning (near 0: pairs)."""
     shadows = scene.shadows
     if shadows.pairs:
-        return shadows.pairs, shadows.wide, shadows.slots
-    return default_capacities(num_faces) + (DEFAULT_SLOTS,)
+        return shadows.pairs, shadows.wide, shadows.slots, shadows.near or shadows.pairs
+    pairs, wide = default_capacities(num_faces)
+    return pairs, wide, DEFAULT_SLOTS, pairs
 
 
 def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."],
                  normals: Float[Array, "... 3"] | None = None):
     """Per light, the visibility of `points` (world space, shape (..., 1)), and what the
-    shadow binning needed: (pairs, wide, slots). Soft visibility in soft mode
+    shadow binning needed: (pairs, wide, slots, near). Soft visibility in soft mode
     (differentiable), hard elsewhere (0 or 1, no gradient). Given the shading `normals`, a
     point clearly facing away from a light (N.L < -1e-6), whose diffuse and specular terms
     are 0 whatever its visibility, is not tested: its visibility is 1."""
     shadows = scene.shadows
     shape = points.shape[:-1]
     flat, ok_point = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
-    pairs_cap, wide_cap, slots = _capacities(scene, geometry.faces.shape[0])
-    caps = (pairs_cap, wide_cap)
-    out, needs = [], (jnp.int32(0), jnp.int32(0), jnp.int32(0))
+    pairs_cap, wide_cap, slots, near_cap = _capacities(scene, geometry.faces.shape[0])
+    out, needs = [], (jnp.int32(0),) * 4
     for light in scene.lights:
         ok = ok_point
         if normals is not None:
@@ -172,22 +173,23 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
             ok = ok & (facing >= -1e-6 * jnp.sqrt(jnp.sum(to_light * to_light, -1)))
         if scene.raster.mode == "soft":
             vis, need = soft_visibility(flat, ok, light.position, geometry.vertices,
-                                        geometry.faces, shadows.bias, shadows.width, caps,
-                                        max(1, slots))
+                                        geometry.faces, shadows.bias, shadows.width,
+                                        (pairs_cap, wide_cap, near_cap), max(1, slots))
         else:
             hit, need = hard_occluded(flat, ok, light.position, geometry.vertices,
-                                      geometry.faces, shadows.bias, caps,
+                                      geometry.faces, shadows.bias, (pairs_cap, wide_cap),
                                       closed_ranges(scene))
             vis = jnp.where(hit, 0.0, 1.0).astype(points.dtype)
-            need = need + (jnp.int32(0),)
+            need = need + (jnp.int32(0), jnp.int32(0))
         needs = tuple(jnp.maximum(a, b) for a, b in zip(needs, need))
         out.append(vis.reshape(shape + (1,)))
     return out, needs
 
 
 def overflowed(needs, scene, num_faces: int) -> Array:
-    pairs, wide, slots = _capacities(scene, num_faces)
-    return (needs[0] > pairs) | (needs[1] > wide) | (needs[2] > max(1, slots))
+    pairs, wide, slots, near = _capacities(scene, num_faces)
+    return (needs[0] > pairs) | (needs[1] > wide) | (needs[2] > max(1, slots)) \
+        | (needs[3] > near)
 
 
 OVERFLOW_MESSAGE = ("diffphong: shadow binning capacity exceeded; render the scene once "
@@ -199,7 +201,8 @@ def with_capacities(scene, caps):
     import dataclasses
 
     return dataclasses.replace(scene, shadows=dataclasses.replace(
-        scene.shadows, pairs=caps.shadow_pairs, wide=caps.shadow_wide, slots=caps.shadow_slots))
+        scene.shadows, pairs=caps.shadow_pairs, wide=caps.shadow_wide, slots=caps.shadow_slots,
+        near=caps.shadow_near))
 
 
 def first_slots(scene) -> int:
@@ -229,13 +232,15 @@ def first_capacities(scene, caps):
     slots = DEFAULT_SLOTS if scene.raster.mode == "soft" else 1
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(scene)):
         pairs, wide = default_capacities(num_faces)
-        return caps._replace(shadow_pairs=pairs, shadow_wide=wide, shadow_slots=slots)
+        return caps._replace(shadow_pairs=pairs, shadow_wide=wide, shadow_slots=slots,
+                             shadow_near=0)
     vertices, faces, offset = [], [], 0
     for obj in scene.objects:
         vertices.append(np.asarray(obj.mesh.vertices, np.float64))
         faces.append(np.asarray(obj.mesh.faces) + offset)
         offset += vertices[-1].shape[0]
-    pairs, wide = host_needs(scene, np.concatenate(vertices), np.concatenate(faces),
-                             closed_ranges(scene))
-    return caps._replace(shadow_pairs=_quarter_octave(int(pairs * 1.25) + 1),
-                         shadow_wide=_pow2(int(wide * 1.25) + 1), shadow_slots=slots)
+    pairs, wide, near = host_needs(scene, np.concatenate(vertices), np.concatenate(faces),
+                                   closed_ranges(scene))
+    grown = lambda n: _quarter_octave(int(n * 1.25) + 1)  # noqa: E731
+    return caps._replace(shadow_pairs=grown(pairs), shadow_wide=_pow2(int(wide * 1.25) + 1),
+                         shadow_slots=slots, shadow_near=grown(near) if near else 0)

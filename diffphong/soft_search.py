@@ -91,8 +91,8 @@ _BELOW = np.tile((np.uint64(1) << _SHIFTS.astype(np.uint64)) - np.uint64(1), CHU
 def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     """The (point, triangle) pairs that may have a coverage above 1e-4, in a list of `slots`
     (pair_point, pair_face: N and 0 past the end), how many there are (more than `slots` is
-    an overflow), each point's distance from the light (N,) and the binnings' (pairs, wide)
-    needs. Each candidate of a point's tile passes a pre-test that only keeps more than the
+    an overflow), each point's distance from the light (N,) and the binnings' (pairs, wide,
+    near) needs, for `caps` = (pairs, wide, near) (`level_capacities`). Each candidate of a point's tile passes a pre-test that only keeps more than the
     exact one: the window on the triangle's range of distances from the light, and the cone
     of directions around the triangle widened by the margin that the sharpening leaves at
     its nearest distance (the exact test follows, in `soft_visibility`). Not
@@ -211,6 +211,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     _, (pairs, total) = jax.lax.while_loop(  # every chunk holding a valid point
         lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
         lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), state))
-    needs = (jnp.max(jnp.stack([b.needed * p for b, (p, _) in zip(all_bins, SOFT_SHARES)])),
-             jnp.max(jnp.stack([b.wide_needed * w for b, (_, w) in zip(all_bins, SOFT_SHARES)])))
+    needs = (all_bins[0].needed,
+             jnp.max(jnp.stack([b.wide_needed * w for b, w in zip(all_bins, SOFT_SHARES)])),
+             jnp.max(jnp.stack([b.needed for b in all_bins[1:]])))
     return pairs[:, 0], pairs[:, 1], total, d, needs

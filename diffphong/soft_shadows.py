@@ -39,8 +39,8 @@ KEPT_RATIO = 2
 
 
 def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
-    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots) needed:
-    `slots` is the capacity of the search's list of (point, triangle) pairs that may count,
+    """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots, near)
+    needed, for `caps` = (pairs, wide, near) (`soft_search.search`): `slots` is the capacity of the search's list of (point, triangle) pairs that may count,
     over all points (`search`)."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
@@ -62,7 +62,7 @@ def soft_visibility(points, valid, light_position, vertices, faces, bias, width,
     vis = jnp.where(opaque, 0.0, jnp.exp(-kept_sums(points, light_position, tri, width,
                                                      sg(bias), d, pair_point, pair_face,
                                                      code, kept, sums)))
-    return vis, needs + (jnp.maximum(total, KEPT_RATIO * kept),)
+    return vis, needs[:2] + (jnp.maximum(total, KEPT_RATIO * kept),) + needs[2:]
 
 
 def _padded(pair_point, pair_face, n):

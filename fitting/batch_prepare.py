@@ -127,9 +127,9 @@ def light_free(layout: Layout) -> bool:
     return any(u.kind == "light" and u.field == "position" for u in layout.units)
 
 
-def _with_shadow_capacities(scenes, pairs: int, wide: int, slots: int):
+def _with_shadow_capacities(scenes, pairs: int, wide: int, slots: int, near: int = 0):
     return [dataclasses.replace(s, shadows=dataclasses.replace(
-        s.shadows, pairs=pairs, wide=wide, slots=slots)) for s in scenes]
+        s.shadows, pairs=pairs, wide=wide, slots=slots, near=near)) for s in scenes]
 
 
 def common_shadow_capacities(scenes: Sequence[Scene], moving: bool) -> list:
@@ -146,7 +146,8 @@ def common_shadow_capacities(scenes: Sequence[Scene], moving: bool) -> list:
                 + [reserve_shadow_capacities(s, float(factor)).shadows.slots
                    for s in scenes if s.raster.mode == "soft"])
     return _with_shadow_capacities(scenes, factor * max(c.shadow_pairs for c in counted),
-                                   factor * max(c.shadow_wide for c in counted), slots)
+                                   factor * max(c.shadow_wide for c in counted), slots,
+                                   factor * max(c.shadow_near for c in counted))
 
 
 def unify_shadow_capacities(problems: Sequence[Problem]) -> list:
@@ -157,6 +158,10 @@ def unify_shadow_capacities(problems: Sequence[Problem]) -> list:
         return list(problems)
     caps = [max(getattr(p.scenes[0].shadows, f) for p in problems)
             for f in ("pairs", "wide", "slots")]
+    # the nearer binnings' pairs: 0 where every problem takes `pairs` for them
+    near = [p.scenes[0].shadows.near for p in problems]
+    caps.append(max(n or p.scenes[0].shadows.pairs for n, p in zip(near, problems))
+                if any(near) else 0)
     return [dataclasses.replace(p, scenes=tuple(_with_shadow_capacities(p.scenes, *caps)))
             for p in problems]
 

@@ -446,7 +446,8 @@ def test_host_count_of_shadow_pairs_equals_the_device_count(cells, light):
     from diffphong import shadow_binning as sb
 
     vertices, faces = (np.asarray(a) for a in _floor(cells=cells))
-    pairs, wide = sb.host_needs(_host_scene(light), vertices.astype(float), faces)
+    pairs, wide, near = sb.host_needs(_host_scene(light), vertices.astype(float), faces)
+    assert near == 0  # hard shadows: one binning
     dirs = jnp.asarray(vertices[faces] - np.asarray(light), jnp.float32)
     bins = sb.bin_faces(dirs, jnp.zeros(()), 1 << 17, 256, False)
     assert (pairs, wide) == (int(bins.needed), int(bins.wide_needed))
@@ -460,7 +461,7 @@ def test_host_count_of_a_triangle_inside_one_cube_face():
     from diffphong import shadow_binning as sb
 
     vertices = np.array([[-0.01, -0.01, 1.0], [0.01, -0.01, 1.0], [0.0, 0.01, 1.0]])
-    assert sb.host_needs(_host_scene([0.0, 0.0, 0.0]), vertices, np.array([[0, 1, 2]])) == (4, 0)
+    assert sb.host_needs(_host_scene([0.0, 0.0, 0.0]), vertices, np.array([[0, 1, 2]])) == (4, 0, 0)
     for xp in (np, jnp):
         boxes = sb.face_boxes(xp.zeros((0, 3, 3)), 0.0, xp, sb.FINE_GRID)
         assert all(np.shape(b) == (6, 0) for b in boxes)

@@ -57,7 +57,7 @@ def _clutter(seed):
 #: every search test's inputs are padded to one shape (points, faces) and capacities, so
 #: that the search compiles once a dtype for all of them
 SHAPE = (3000, 320)
-SEARCH_CAPS, SEARCH_SLOTS = (1 << 20, 1024), 1 << 17
+SEARCH_CAPS, SEARCH_SLOTS = (1 << 20, 1024, 1 << 20), 1 << 17
 
 
 _search = jax.jit(search, static_argnums=(6, 7))
@@ -80,8 +80,7 @@ def _search_against_formula(points, valid, vertices, faces, bias, width, dtype):
         cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width),
         jnp.asarray(valid), SEARCH_CAPS, SEARCH_SLOTS)
     total = int(total)
-    assert total <= SEARCH_SLOTS and int(needs[0]) <= SEARCH_CAPS[0] and \
-        int(needs[1]) <= SEARCH_CAPS[1]
+    assert total <= SEARCH_SLOTS and all(int(a) <= b for a, b in zip(needs, SEARCH_CAPS))
     pair_point, pair_face = np.asarray(pair_point)[:total], np.asarray(pair_face)[:total]
     real = (pair_point < n) & (pair_face < f)
     found = np.zeros(cover.shape, bool)
@@ -103,6 +102,28 @@ def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
     must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype)
     assert must.sum() > 200  # the scene has shadows to find
     assert not np.any(missed), np.argwhere(missed)[:5]
+
+
+def test_host_count_of_the_soft_binnings_equals_the_search():
+    """The host's count of the soft search's binnings (NumPy, float64: `host_needs`), which
+    sizes a first soft render's capacities, is the search's own (float32): the first level's
+    pairs, the wide triangles (each level's times its share's divisor) and the nearer
+    levels' pairs, on the clutter's 320 faces (padded as the search's are)."""
+    from diffphong import shadow_binning as sb
+
+    points, valid, vertices, faces = _clutter(1)
+    faces = np.concatenate([faces, np.repeat(faces[-1:], SHAPE[1] - len(faces), 0)])
+    points = np.concatenate([points, np.repeat(points[:1], SHAPE[0] - len(points), 0)])
+    valid = np.concatenate([valid, np.zeros(SHAPE[0] - len(valid), bool)])
+    scene = type("Scene", (), {"raster": type("R", (), {"mode": "soft"}),
+                               "shadows": type("S", (), {"width": 1e-3}),
+                               "lights": [type("L", (), {"position": LIGHT})]})
+    host = sb.host_needs(scene, vertices, faces)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    needs = _search(f32(points), f32(LIGHT), f32(vertices)[jnp.asarray(faces)], f32(BIAS),
+                    f32(1e-3), jnp.asarray(valid), SEARCH_CAPS, SEARCH_SLOTS)[4]
+    assert host[0] > 0 and host[2] > 0
+    assert host == tuple(int(n) for n in needs)
 
 
 def test_float32_fine_sphere_does_not_shadow_its_lit_cap():
@@ -127,8 +148,9 @@ def test_float32_fine_sphere_does_not_shadow_its_lit_cap():
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     vis, needs = jax.jit(lambda p, l, v: soft_visibility(
         p, jnp.asarray(lit), l, v, jnp.asarray(faces, jnp.int32), f32(2.3e-4), f32(1e-4),
-        (1 << 21, 1 << 14), 1 << 20))(f32(points), f32(light), f32(vertices))
-    assert int(needs[0]) <= 1 << 21 and int(needs[1]) <= 1 << 14 and int(needs[2]) <= 1 << 20
+        (1 << 21, 1 << 14, 0), 1 << 20))(f32(points), f32(light), f32(vertices))
+    assert int(needs[0]) <= 1 << 21 and int(needs[1]) <= 1 << 14 and int(needs[2]) <= 1 << 20 \
+        and int(needs[3]) <= 1 << 21
     np.testing.assert_array_equal(np.asarray(vis)[lit], 1.0)
 
 

@@ -19,7 +19,7 @@ from diffphong.shadows import soft_visibility
 LIGHT = np.array([0.1, 3.0, 0.2])
 BIAS = 1e-4
 WIDTH = 1e-4
-CAPS = (1 << 14, 64)
+CAPS = (1 << 14, 64, 0)  # (pairs, wide, near: 0, the same as pairs)
 
 
 def _scene():
