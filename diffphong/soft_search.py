@@ -92,11 +92,12 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     """The (point, triangle) pairs that may have a coverage above 1e-4, in a list of `slots`
     (pair_point, pair_face: N and 0 past the end), how many there are (more than `slots` is
     an overflow), each point's distance from the light (N,) and the binnings' (pairs, wide,
-    near) needs, for `caps` = (pairs, wide, near) (`level_capacities`). Each candidate of a point's tile passes a pre-test that only keeps more than the
-    exact one: the window on the triangle's range of distances from the light, and the cone
-    of directions around the triangle widened by the margin that the sharpening leaves at
-    its nearest distance (the exact test follows, in `soft_visibility`). Not
-    differentiated: every input is a constant here."""
+    near) needs, for `caps` = (pairs, wide, near) (`level_capacities`). Each candidate of a
+    point's tile passes a pre-test that only keeps more than the exact one: the window on
+    the triangle's range of distances from the light, and the cone of directions around the
+    triangle widened by the margin that the sharpening leaves at its nearest distance (the
+    exact test follows, in `soft_visibility`). Not differentiated: every input is a
+    constant here."""
     num_points = s_points.shape[0]
     margin = soft_margin(s_width)
     levels = soft_levels(s_tri.shape[0])

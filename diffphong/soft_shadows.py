@@ -40,8 +40,8 @@ KEPT_RATIO = 2
 
 def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):
     """Soft visibility (N,) in [0, 1] (differentiable), and the (pairs, wide, slots, near)
-    needed, for `caps` = (pairs, wide, near) (`soft_search.search`): `slots` is the capacity of the search's list of (point, triangle) pairs that may count,
-    over all points (`search`)."""
+    needed, for `caps` = (pairs, wide, near) (`soft_search.search`): `slots` is the capacity
+    of the search's list of (point, triangle) pairs that may count, over all points."""
     tri = vertices[faces]
     sg = jax.lax.stop_gradient
     pair_point, pair_face, total, d, needs = search(
