@@ -82,14 +82,26 @@ class RasterStats(NamedTuple):
     shadow_slots_needed: Array | int = 0
     shadow_near_needed: Array | int = 0
 
-    def overflow(self, caps: Capacities) -> Array:
-        over = (self.pairs_needed > caps.pairs) | (self.per_tile_needed > caps.per_tile)
+    def overflows(self, caps: Capacities) -> dict:
+        """Per field of `caps` that the run may exceed, whether it did."""
+        over = {"pairs": self.pairs_needed > caps.pairs,
+                "per_tile": self.per_tile_needed > caps.per_tile}
+        if not caps.clip:
+            over["clip"] = self.crossing > 0
         if caps.shadow_pairs:
-            over = over | (self.shadow_pairs_needed > caps.shadow_pairs) \
-                | (self.shadow_wide_needed > caps.shadow_wide) \
-                | (self.shadow_slots_needed > caps.shadow_slots) \
-                | (self.shadow_near_needed > (caps.shadow_near or caps.shadow_pairs))
-        return over if caps.clip else over | (self.crossing > 0)
+            over.update(shadow_pairs=self.shadow_pairs_needed > caps.shadow_pairs,
+                        shadow_wide=self.shadow_wide_needed > caps.shadow_wide,
+                        shadow_slots=self.shadow_slots_needed > caps.shadow_slots,
+                        shadow_near=self.shadow_near_needed
+                        > (caps.shadow_near or caps.shadow_pairs))
+        return over
+
+    def overflow(self, caps: Capacities) -> Array:
+        flags = list(self.overflows(caps).values())
+        over = flags[0]
+        for flag in flags[1:]:
+            over = over | flag
+        return over
 
 
 class Fragments(eqx.Module):

@@ -201,12 +201,16 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             c, stats.shadow_slots_needed)
     if _is_traced(scene):
         out, stats = fn(scene, caps)
-        message = ("diffphong: rasterizer capacity exceeded under an outer jit/grad; "
-                   "render the scene once outside the transformation (or pass capacities=) "
-                   "so that the capacities are sized for it")
-        flag = stats.overflow(caps)
-        out = jax.tree_util.tree_map(lambda x: eqx.error_if(x, flag, message)
-                                     if eqx.is_inexact_array(x) else x, out)
+        over = stats.overflows(caps)  # the first field exceeded names the error
+        messages = [f"diffphong: rasterizer capacity exceeded under an outer jit/grad "
+                    f"(Capacities.{name}={getattr(caps, name)}); render the scene once "
+                    "outside the transformation (or pass capacities= with more) so that the "
+                    "capacities are sized for it" for name in over]
+        flags = jnp.stack([jnp.asarray(f) for f in over.values()])
+        first = jnp.argmax(flags)
+        out = jax.tree_util.tree_map(
+            lambda x: eqx.branched_error_if(x, jnp.any(flags), first, messages)
+            if eqx.is_inexact_array(x) else x, out)
         return out, caps
     out, caps = grow_until_fits(lambda c: fn(scene, c), caps, k, key, settle)
     if scene.shadows is not None and scene.shadows.closed:

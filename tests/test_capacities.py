@@ -186,3 +186,39 @@ def test_shadow_pairs_round_to_quarter_octaves(n, expected):
     from diffphong.raster import _quarter_octave
 
     assert _quarter_octave(n) == expected
+
+
+def test_overflows_name_each_capacity_exceeded():
+    """By hand: each field of the capacities that a run's needs exceed is flagged, the
+    nearer soft binnings' pairs against `shadow_pairs` where `shadow_near` is 0, and
+    `overflow` is any of them; without shadows their needs are not looked at."""
+    from diffphong.raster import RasterStats
+
+    caps = Capacities(pairs=64, per_tile=8, clip=False, shadow_pairs=100, shadow_wide=4,
+                      shadow_slots=50)
+    stats = RasterStats(pairs_needed=64, per_tile_needed=9, crossing=0, shadow_pairs_needed=100,
+                        shadow_wide_needed=5, shadow_slots_needed=50, shadow_near_needed=101)
+    over = {k: bool(v) for k, v in stats.overflows(caps).items()}
+    assert over == {"pairs": False, "per_tile": True, "clip": False, "shadow_pairs": False,
+                    "shadow_wide": True, "shadow_slots": False, "shadow_near": True}
+    assert not stats.overflows(caps._replace(shadow_near=101))["shadow_near"]
+    assert bool(stats.overflow(caps))
+    fits = stats._replace(per_tile_needed=8, shadow_wide_needed=4, shadow_near_needed=100)
+    assert not bool(fits.overflow(caps))
+    assert bool(fits._replace(crossing=1).overflow(caps))  # a crossing face needs clip
+    plain = caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0)
+    assert set(fits.overflows(plain)) == {"pairs", "per_tile", "clip"}
+
+
+def test_traced_overflow_names_the_capacity(tmp_path):
+    """Under an outer jit, where capacities cannot grow, an overflow stops with an error that
+    names the capacity exceeded and its value."""
+    import equinox as eqx
+    import jax
+
+    scene = _scene(tmp_path)
+    caps = render_module.counted_capacities(render_module.canonicalize(scene))
+    tiny = caps._replace(per_tile=1)  # the second field: the message is the one exceeded
+    traced = eqx.filter_jit(lambda s: diffphong.render(s, capacities=tiny))
+    with pytest.raises(Exception, match=r"capacity exceeded .*\(Capacities\.per_tile=1\)"):
+        jax.block_until_ready(traced(scene))

@@ -232,7 +232,7 @@ def test_shadow_overflow_is_grown_or_raised(tmp_path):
     tiny = caps._replace(shadow_pairs=16, shadow_wide=1, shadow_slots=1)
     np.testing.assert_array_equal(np.asarray(diffphong.render(loaded, capacities=tiny)), image)
     traced = eqx.filter_jit(lambda s: diffphong.render(s, capacities=tiny))
-    with pytest.raises(Exception, match="capacity exceeded"):
+    with pytest.raises(Exception, match=r"capacity exceeded .*\(Capacities\.shadow_pairs=16\)"):
         jax.block_until_ready(traced(loaded))
 
 
