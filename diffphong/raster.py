@@ -17,7 +17,9 @@ Two passes, as in DESIGN.md:
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from typing import NamedTuple
 
 import equinox as eqx
@@ -97,11 +99,7 @@ class RasterStats(NamedTuple):
         return over
 
     def overflow(self, caps: Capacities) -> Array:
-        flags = list(self.overflows(caps).values())
-        over = flags[0]
-        for flag in flags[1:]:
-            over = over | flag
-        return over
+        return functools.reduce(operator.or_, self.overflows(caps).values())
 
 
 class Fragments(eqx.Module):
@@ -431,18 +429,24 @@ def default_capacities(num_pieces: int, k: int, clip: bool = True, tile: int = T
 
 def capacities_for(stats: RasterStats, caps: Capacities, k: int) -> Capacities:
     """Capacities that fit `stats` with some headroom, never smaller than `caps`."""
-    pairs = max(caps.pairs, _pow2(int(int(stats.pairs_needed) * 1.25) + 1))
-    per_tile = max(caps.per_tile, _pow2(int(int(stats.per_tile_needed) * 1.25) + 1), _pow2(k))
+    pairs = max(caps.pairs, headroom(stats.pairs_needed))
+    per_tile = max(caps.per_tile, headroom(stats.per_tile_needed), _pow2(k))
     clip = caps.clip or bool(int(stats.crossing) > 0)
     shadow = caps[4:]
     if caps.shadow_pairs:  # grown as the rasterizer's
-        grown = lambda n: _quarter_octave(int(int(n) * 1.25) + 1)  # noqa: E731
+        sort_sized = lambda n: headroom(n, _quarter_octave)  # noqa: E731
         near = int(stats.shadow_near_needed)
-        shadow = (max(caps.shadow_pairs, grown(stats.shadow_pairs_needed)),
-                  max(caps.shadow_wide, _pow2(int(int(stats.shadow_wide_needed) * 1.25) + 1)),
-                  max(caps.shadow_slots, grown(stats.shadow_slots_needed)),
-                  max(caps.shadow_near, grown(near)) if near else caps.shadow_near)
+        shadow = (max(caps.shadow_pairs, sort_sized(stats.shadow_pairs_needed)),
+                  max(caps.shadow_wide, headroom(stats.shadow_wide_needed)),
+                  max(caps.shadow_slots, sort_sized(stats.shadow_slots_needed)),
+                  max(caps.shadow_near, sort_sized(near)) if near else caps.shadow_near)
     return Capacities(pairs, per_tile, caps.tile, clip, *shadow)
+
+
+def headroom(needed, rounding=None) -> int:
+    """The capacity for `needed`: a quarter more, rounded up by `rounding` (a power of two
+    unless given)."""
+    return (rounding or _pow2)(int(int(needed) * 1.25) + 1)
 
 
 def _pow2(n: int) -> int:

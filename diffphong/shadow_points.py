@@ -27,7 +27,6 @@ def point_tiles(q: Array, grid: int = GRID) -> Array:
     return (face * grid + tile(frame[:, 1])) * grid + tile(frame[:, 0])
 
 
-
 def by_work(counts: Array):
     """Points ordered by their count of candidates, busiest first, padded to whole chunks,
     and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""

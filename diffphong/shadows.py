@@ -216,9 +216,9 @@ def first_slots(scene) -> int:
 def settled_slots(caps, needed: int):
     """`caps` with the soft pass's pairs sized for `needed` (with the rasterizer's headroom)
     where that is at most half of them (a first guess that fitted), else as they are."""
-    from .raster import _quarter_octave
+    from .raster import _quarter_octave, headroom
 
-    sized = _quarter_octave(int(needed * 1.25) + 1)
+    sized = headroom(needed, _quarter_octave)
     return caps._replace(shadow_slots=sized) if 2 * sized <= caps.shadow_slots else caps
 
 
@@ -226,7 +226,7 @@ def first_capacities(scene, caps):
     """`caps` with the shadow capacities of a scene: the pairs and wide triangles counted on
     the host for a concrete scene (with the headroom of the rasterizer's), a guess for a
     traced one."""
-    from .raster import _pow2, _quarter_octave
+    from .raster import _quarter_octave, headroom
 
     num_faces = sum(o.mesh.num_faces for o in scene.objects)
     slots = DEFAULT_SLOTS if scene.raster.mode == "soft" else 1
@@ -241,6 +241,6 @@ def first_capacities(scene, caps):
         offset += vertices[-1].shape[0]
     pairs, wide, near = host_needs(scene, np.concatenate(vertices), np.concatenate(faces),
                                    closed_ranges(scene))
-    grown = lambda n: _quarter_octave(int(n * 1.25) + 1)  # noqa: E731
-    return caps._replace(shadow_pairs=grown(pairs), shadow_wide=_pow2(int(wide * 1.25) + 1),
-                         shadow_slots=slots, shadow_near=grown(near) if near else 0)
+    return caps._replace(shadow_pairs=headroom(pairs, _quarter_octave),
+                         shadow_wide=headroom(wide), shadow_slots=slots,
+                         shadow_near=headroom(near, _quarter_octave) if near else 0)
