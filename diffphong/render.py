@@ -196,7 +196,7 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     settle = None
     if scene.shadows is not None and scene.raster.mode == "soft" and not known:
         # the first render of the structure here (a guess, or a stored program's): the
-        # soft pairs it keeps are those its need calls for, where at most half of these
+        # soft pairs it keeps are those its need calls for, where at most 3/4 of these
         settle = lambda c, stats: shadows.settled_slots(  # noqa: E731
             c, stats.shadow_slots_needed)
     if _is_traced(scene):

@@ -40,9 +40,9 @@ GRID = 96
 #: fits), whose shadow rays test a quarter fewer triangles than at 96
 FINE_GRID = 128
 #: the tiles per side of the soft binning of the full margin, whose boxes are wide already:
-#: coarser tiles sort a third of the pairs of GRID's, for half again as many tests of
-#: the far occluders (a ball on the ground: its sort was the soft search's largest cost)
-SOFT_GRID = 48
+#: coarser tiles sort fewer pairs, for more tests of the far occluders (the ball on the
+#: ground at 256x256: 250k pairs at 64, against 169k at 48, for a 4% faster frame)
+SOFT_GRID = 64
 #: levels of the distance bounds that order each tile's triangles
 BOUND_LEVELS = (1 << 15) - 1
 #: the frusta of the cube faces are widened by this much (face units), and every box too, so
@@ -60,7 +60,7 @@ MAX_WIDTH = 1e-3
 #: counted yet: at least DEFAULT_SLOTS, and SLOTS_PER_POINT per fragment of the frame (the
 #: ball on the ground needs 1.4 a fragment at 64x64 and 1,282 faces, 3.2 at 256x256 and
 #: 20,482), so that a first render compiles once; `render` then keeps the capacity its
-#: need calls for where that is at most half the guess
+#: need calls for where that is at most 3/4 of the guess
 DEFAULT_SLOTS = 1 << 14
 SLOTS_PER_POINT = 8
 #: triangles boxed into more than BIG_TILES tiles (a ground plane under the light) are not
@@ -207,6 +207,42 @@ def face_boxes(dirs, margin, xp=jnp, grid=GRID, soft=False):
             any_ok)  # each (6, F)
 
 
+def light_frame(dirs, xp=jnp):
+    """The orientation (3, 3) of a light's cube map, for triangles with corners `dirs` (F, 3,
+    3) from the light: the rotation that turns the mean of the unit directions to their
+    centroids (triangles of no area left out) onto the nearer of the +z and -z axes, so that
+    a compact scene lies around one cube face's centre. There few triangles cross a face's
+    border, where they take the general path (`face_boxes`, whose boxes are wider), and no
+    tile is narrowed by the projection: the ball on the ground at 256x256, seen from (2, 2, 3),
+    needs 169k pairs and 16 wide triangles for the full soft margin, against 474k and 7,640
+    in the world's axes. The identity where that mean is short (triangles all around the
+    light). Any orientation bins exactly (points and triangles are turned alike); only the
+    cost depends on it. NumPy (host counts) or JAX; no gradient is needed of it."""
+    a, b, c = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+    normal = xp.cross(b - a, c - a)
+    centroid = a + b + c
+    length = xp.sqrt(xp.sum(centroid * centroid, -1, keepdims=True))
+    use = (xp.sum(normal * normal, -1, keepdims=True) > 0) & (length > 0)
+    mean = xp.sum(xp.where(use, centroid / xp.where(use, length, 1.0), 0.0), 0)
+    size = xp.sqrt(xp.sum(mean * mean))
+    ok = size > 1e-3 * xp.maximum(xp.sum(use), 1)
+    m = mean / xp.where(ok, size, 1.0)
+    # Rodrigues' rotation of m onto t = (0, 0, +-1): I + K + K^2 / (1 + m.t), K the cross
+    # product by m x t; m.t = |m_z| >= 0 keeps the division away from 0
+    sign = xp.where(m[2] >= 0, 1.0, -1.0)
+    v = (m[1] * sign, -m[0] * sign, 0.0 * m[0])
+    zero = 0.0 * m[0]
+    k = xp.stack([xp.stack([zero, -v[2], v[1]]), xp.stack([v[2], zero, -v[0]]),
+                  xp.stack([-v[1], v[0], zero])])
+    frame = xp.eye(3, dtype=dirs.dtype) + k + (k @ k) / (1.0 + xp.abs(m[2]))
+    return xp.where(ok, frame, xp.eye(3, dtype=dirs.dtype))
+
+
+def in_frame(x, frame):
+    """Directions x (..., 3) in the light's cube-map frame (`light_frame`)."""
+    return x @ frame.T
+
+
 def _tile(w, ok, xp, grid=GRID):
     return xp.clip(xp.floor((xp.where(ok, w, 0.0) + 1.0) * (grid / 2.0)), 0,
                    grid - 1).astype(np.int32)
@@ -284,6 +320,8 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
     for light, (margin, grid, (nearer, share)) in itertools.product(scene.lights, binnings):
         position = np.asarray(light.position, np.float64)
         dirs = vertices[faces] - position
+        if soft:  # the soft search's cube map (`points_setup`)
+            dirs = in_frame(dirs, light_frame(dirs, np))
         keep = None if soft else shadow_faces(vertices[faces], position, closed_ranges, np)
         keep = np.ones(faces.shape[0], bool) if keep is None else keep
         _, box, fast = _fast_boxes(dirs, margin, np, grid, soft)

@@ -11,7 +11,7 @@ from jaxtyping import Array
 
 from .raster import _sort_pairs
 from .shadow_binning import (CHUNK, GRID, _FRAME_AXES, _FRAME_SIGNS, _major_face, _tile,
-                             bin_faces, grid_for)
+                             bin_faces, grid_for, in_frame, light_frame)
 
 
 def point_tiles(q: Array, grid: int = GRID) -> Array:
@@ -47,18 +47,25 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     light, its tile's start, the distance within which a triangle may shade it, which points
     are tested at all, each point's count of candidates: its tile's triangles nearer than
     that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
-    for the loops test no others; only the triangles `keep` keeps are binned, where given."""
+    for the loops test no others; and the cube map's orientation, in which points and
+    triangles are binned (q and d are the world's): for soft shadows `light_frame`, whose
+    face centre holds a compact scene; for hard ones (None) the world's axes, whose tiles
+    are narrower off a face's centre: turned, the hard ball on the ground at 256x256 took
+    8% longer. Only the triangles `keep` keeps are binned, where given."""
     capacity, wide_capacity = caps
-    bins = bin_faces(tri - light_position, margin, capacity, wide_capacity, soft, keep=keep)
+    dirs = tri - light_position
+    frame = light_frame(dirs) if soft else None
+    turn = (lambda x: x) if frame is None else (lambda x: in_frame(x, frame))  # noqa: E731
+    bins = bin_faces(turn(dirs), margin, capacity, wide_capacity, soft, keep=keep)
     q = points - light_position
     d = jnp.sqrt(jnp.sum(q * q, -1))
-    tile = point_tiles(q, grid_for(tri.shape[0], soft))
+    tile = point_tiles(turn(q), grid_for(tri.shape[0], soft))
     limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
     first = bins.start[tile]
     valid = valid & (d > 2 * bias)
     counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0),
                     limit if upto is None else upto(d, limit), capacity)
-    return bins, q, d, first, limit, valid, counts
+    return bins, q, d, first, limit, valid, counts, frame
 
 
 def nearer(bins, first, counts, limit, capacity):

@@ -96,7 +96,7 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
-    bins, q, d, first, limit, valid, counts = points_setup(
+    bins, q, d, first, limit, valid, counts, _ = points_setup(
         points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False,
         keep=shadow_faces(tri, light_position, closed_ranges))
     table = tri.reshape(-1, 9)
@@ -215,11 +215,13 @@ def first_slots(scene) -> int:
 
 def settled_slots(caps, needed: int):
     """`caps` with the soft pass's pairs sized for `needed` (with the rasterizer's headroom)
-    where that is at most half of them (a first guess that fitted), else as they are."""
+    where that is at most three quarters of them (a first guess that fitted: a quarter
+    fewer pairs is worth the next render's compile, the list's gathers costing as much as
+    its length), else as they are."""
     from .raster import _quarter_octave, headroom
 
     sized = headroom(needed, _quarter_octave)
-    return caps._replace(shadow_slots=sized) if 2 * sized <= caps.shadow_slots else caps
+    return caps._replace(shadow_slots=sized) if 4 * sized <= 3 * caps.shadow_slots else caps
 
 
 def first_capacities(scene, caps):

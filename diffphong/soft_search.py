@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .shadow_binning import (BIG_SLOTS, CHUNK, COVERAGE_LOGIT, SOFT_SHARES, _dot, _unit,
-                             bin_faces, distance_bounds, level_capacities, soft_levels,
-                             soft_margin)
+                             bin_faces, distance_bounds, in_frame, level_capacities,
+                             soft_levels, soft_margin)
 from .shadow_points import by_work, nearer, point_tiles, points_setup
 from .soft_coverage import block_terms
 
@@ -107,14 +107,15 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     # each triangle of a point's tile from one binning: the level whose distance range (a
     # fraction of the point's distance from the light) holds its distance bound
     cut_of = lambda f: lambda d, limit: jnp.minimum(f * d, limit)  # noqa: E731
-    bins, q_all, d, first, limit, valid, count = points_setup(
+    bins, q_all, d, first, limit, valid, count, frame = points_setup(
         s_points, valid, s_light, s_tri, s_bias, margin, shares[0], True,
         upto=cut_of(levels[1][0]))
     all_bins, bases, ends, cuts = [bins], [first], [count], [jnp.zeros_like(d)]
     for i, (fraction, scale, grid) in enumerate(levels[1:], 1):
         capacity, wide_capacity = shares[i]
-        level = bin_faces(s_tri - s_light, margin * scale, capacity, wide_capacity, True, grid)
-        tile = point_tiles(q_all, grid)
+        level = bin_faces(in_frame(s_tri - s_light, frame), margin * scale, capacity,
+                          wide_capacity, True, grid)
+        tile = point_tiles(in_frame(q_all, frame), grid)
         start_i = level.start[tile]
         in_tile = jnp.where(valid, level.count[tile], 0)
         cut = cut_of(fraction)(d, limit)

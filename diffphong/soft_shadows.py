@@ -34,8 +34,10 @@ BLOCK = 1 << 15
 #: the sum of `softplus` terms above which the visibility (exp(-sum), below 1e-13) is 0
 OPAQUE_SUM = 30.0
 #: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
-#: `slots` (the exact test keeps a third of the listed pairs of a ball on the ground)
-KEPT_RATIO = 2
+#: `slots` (the exact test keeps 30% of the listed pairs of the ball on the ground at
+#: 256x256, 28% at 64x64): its gathers and scatters cost as much as its length, and a
+#: third instead of a half took 7% off that frame's forward+backward
+KEPT_RATIO = 3
 
 
 def soft_visibility(points, valid, light_position, vertices, faces, bias, width, caps, slots):

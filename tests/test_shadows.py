@@ -449,7 +449,8 @@ def test_host_count_of_shadow_pairs_equals_the_device_count(cells, light):
     pairs, wide, near = sb.host_needs(_host_scene(light), vertices.astype(float), faces)
     assert near == 0  # hard shadows: one binning
     dirs = jnp.asarray(vertices[faces] - np.asarray(light), jnp.float32)
-    bins = sb.bin_faces(dirs, jnp.zeros(()), 1 << 17, 256, False)
+    bins = sb.bin_faces(sb.in_frame(dirs, sb.light_frame(dirs)), jnp.zeros(()), 1 << 17, 256,
+                        False)
     assert (pairs, wide) == (int(bins.needed), int(bins.wide_needed))
 
 
@@ -554,8 +555,9 @@ def test_skipping_far_sides_of_closed_meshes_keeps_every_shadow():
 def test_first_guess_of_the_soft_pairs_and_its_settling():
     """By hand: a 20 x 16 frame of 4 fragments a pixel, 2x2 supersampled, has 5,120
     fragments: 8 a fragment is 40,960 (5 x 2^13, the quarter octave above); a render that
-    needed 10,000 settles to 12,501 -> 14,336 (7 x 2^11), at most half of 40,960; one that
-    needed 20,000 keeps the guess (25,001 -> 28,672 is more than half)."""
+    needed 10,000 settles to 12,501 -> 14,336 (7 x 2^11), and one that needed 20,000 to
+    25,001 -> 28,672 (7 x 2^12), at most 3/4 of 40,960 (30,720); one that needed 25,000
+    keeps the guess (31,251 -> 32,768 is more)."""
     from diffphong import shadows
 
     scene = type("Scene", (), {"sample_width": 40, "sample_height": 32,
@@ -563,7 +565,8 @@ def test_first_guess_of_the_soft_pairs_and_its_settling():
     assert shadows.first_slots(scene) == 40960
     caps = Capacities(1, 1, shadow_pairs=8, shadow_wide=1, shadow_slots=40960)
     assert shadows.settled_slots(caps, 10000).shadow_slots == 14336
-    assert shadows.settled_slots(caps, 20000) == caps
+    assert shadows.settled_slots(caps, 20000).shadow_slots == 28672
+    assert shadows.settled_slots(caps, 25000) == caps
     tiny = type("Scene", (), {"sample_width": 2, "sample_height": 2,
                               "raster": type("R", (), {"faces_per_pixel": 1})})
     assert shadows.first_slots(tiny) == shadows.DEFAULT_SLOTS

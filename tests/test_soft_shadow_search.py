@@ -234,3 +234,27 @@ def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
     own = must[np.arange(len(points)), 2 + np.arange(len(points))]
     assert own.sum() > 100, own.sum()  # most slivers shade their own point
     assert not np.any(missed), np.argwhere(missed)[:5]
+
+
+@pytest.mark.parametrize("xp", ["numpy", "jax"])
+def test_light_frame_turns_the_mean_direction_onto_an_axis(xp):
+    """By hand: triangles whose centroids lie along m = (2, -1, -2) / 3 from the light, at
+    distances 1 to 3, and one of no area toward +x (left out): the soft search's cube map
+    (`light_frame`) is a rotation (orthonormal, determinant 1) that turns m onto -z, the
+    axis nearer to it; triangles in opposite pairs around the light have no mean direction,
+    and keep the world's axes. NumPy in float64, JAX in float32."""
+    from diffphong import shadow_binning as sb
+
+    m = np.array([2.0, -1.0, -2.0]) / 3.0
+    offsets = np.array([[0.1, 0.0, 0.05], [-0.05, 0.1, 0.0], [-0.05, -0.1, -0.05]])
+    tri = np.stack([s * m + offsets for s in (1.0, 2.0, 3.0)] + [np.full((3, 3), [1.0, 0, 0])])
+    lib, tol = (np, 1e-12) if xp == "numpy" else (jnp, 1e-6)
+    cast = (lambda a: a) if xp == "numpy" else (lambda a: jnp.asarray(a, jnp.float32))
+    frame = np.asarray(sb.light_frame(cast(tri), lib), np.float64)
+    np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=tol)
+    assert abs(np.linalg.det(frame) - 1.0) < tol
+    np.testing.assert_allclose(frame @ m, [0.0, 0.0, -1.0], atol=tol)
+    np.testing.assert_allclose(np.asarray(sb.in_frame(cast(m), cast(frame))), frame @ m,
+                               atol=tol)
+    around = np.concatenate([tri[:3], -tri[:3]])
+    np.testing.assert_array_equal(np.asarray(sb.light_frame(cast(around), lib)), np.eye(3))
