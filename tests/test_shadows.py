@@ -449,8 +449,7 @@ def test_host_count_of_shadow_pairs_equals_the_device_count(cells, light):
     pairs, wide, near = sb.host_needs(_host_scene(light), vertices.astype(float), faces)
     assert near == 0  # hard shadows: one binning
     dirs = jnp.asarray(vertices[faces] - np.asarray(light), jnp.float32)
-    bins = sb.bin_faces(sb.in_frame(dirs, sb.light_frame(dirs)), jnp.zeros(()), 1 << 17, 256,
-                        False)
+    bins = sb.bin_faces(dirs, jnp.zeros(()), 1 << 17, 256, False)
     assert (pairs, wide) == (int(bins.needed), int(bins.wide_needed))
 
 
