@@ -77,21 +77,33 @@ BIG_SLOTS = 8
 #: the margin is narrow): a receiver's own neighbours, near it, come from the last level,
 #: of few triangles a tile
 SOFT_FRACTIONS = (0.0, 0.8, 0.95)
+#: meshes of up to FEW_FACES (padded) faces take two soft binnings, SOFT_FRACTIONS_FEW in
+#: tiles of SOFT_GRID and NEAR_GRID: a third one's sort costs them more than it saves (the
+#: ball on the ground's visibility forward+backward, 1,282 faces: 17.2 against 19.9 ms at
+#: 64x64, 187 against 189 ms at 256x256; 20,482 faces at 64x64: 99 against 107 ms, but 518
+#: against 488 ms at 256x256, where its finer tiles pay)
+FEW_FACES = 1 << 13
+SOFT_FRACTIONS_FEW = (0.0, 0.9)
+NEAR_GRID = 64
 #: the share of the wide triangles' capacity that each soft binning has, as divisors; each
 #: level's need is reported times its divisor, so that the one capacity fits every level (a
 #: narrower margin leaves fewer triangles across cube faces: the ball on the ground at
-#: 256x256, 7,640, 2,244 and 841). The pairs, whose tiles are finer at the nearer levels, are
-#: not always fewer there (473,689, 207,888 and 106,363 on that ball; 42,800, 92,318 and
+#: 256x256 in the world's axes, 7,640, 2,244 and 841). The pairs, whose tiles are finer at the nearer levels, are
+#: not always fewer there (473,689, 207,888 and 106,363 on that ball, then; 42,800, 92,318 and
 #: 244,523 among the large triangles of tests/test_soft_shadow_search.py): the first level
 #: has the `pairs` capacity, the nearer ones share their own (`near`)
 SOFT_SHARES = (1, 4, 8)
 
 
 def soft_levels(num_faces: int) -> tuple[tuple[float, float, int], ...]:
-    """(fraction, margin scale, grid) of each binning of the soft search."""
-    fine = FINE_GRID if num_faces <= 1 << 15 else GRID
-    return tuple((f, (1.0 - f) / f if f else 1.0, grid)
-                 for f, grid in zip(SOFT_FRACTIONS, (SOFT_GRID, GRID, fine)))
+    """(fraction, margin scale, grid) of each binning of the soft search, for a (padded)
+    mesh of `num_faces` faces."""
+    if num_faces <= FEW_FACES:
+        fractions, grids = SOFT_FRACTIONS_FEW, (SOFT_GRID, NEAR_GRID)
+    else:
+        fractions = SOFT_FRACTIONS
+        grids = (SOFT_GRID, GRID, FINE_GRID if num_faces <= 1 << 15 else GRID)
+    return tuple((f, (1.0 - f) / f if f else 1.0, grid) for f, grid in zip(fractions, grids))
 
 
 def level_capacities(caps) -> tuple[tuple[int, int], ...]:

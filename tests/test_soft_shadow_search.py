@@ -63,7 +63,28 @@ SEARCH_CAPS, SEARCH_SLOTS = (1 << 20, 1024, 1 << 20), 1 << 17
 _search = jax.jit(search, static_argnums=(6, 7))
 
 
-def _search_against_formula(points, valid, vertices, faces, bias, width, dtype):
+def _three_levels(*args):
+    """`search` with the three binnings of a mesh above FEW_FACES faces (traced while
+    FEW_FACES is 0: its own function, so that no trace of `_search` is reused)."""
+    return search(*args)
+
+
+_search_three = jax.jit(_three_levels, static_argnums=(6, 7))
+
+
+def _runner(levels, monkeypatch):
+    """The compiled search of `levels` binnings for SHAPE's faces (3: FEW_FACES patched to 0
+    for this test)."""
+    from diffphong import shadow_binning as sb
+
+    if levels == 3:
+        monkeypatch.setattr(sb, "FEW_FACES", 0)
+    assert len(sb.soft_levels(SHAPE[1])) == levels
+    return _search_three if levels == 3 else _search
+
+
+def _search_against_formula(points, valid, vertices, faces, bias, width, dtype,
+                            run=_search):
     """The pairs the formula keeps (coverage above 1e-4 in float64; in float32 above 1.2e-4,
     off the cut's rounding), (N, F), and those of them the search missed; the search, given
     the inputs padded to SHAPE (invalid copies of the first point, copies of the last
@@ -76,7 +97,7 @@ def _search_against_formula(points, valid, vertices, faces, bias, width, dtype):
     points = np.concatenate([points, np.repeat(points[:1], size - n, 0)])
     valid = np.concatenate([valid, np.zeros(size - n, bool)])
     faces = np.concatenate([faces, np.repeat(faces[-1:], count - f, 0)])
-    pair_point, pair_face, total, _, needs = _search(
+    pair_point, pair_face, total, _, needs = run(
         cast(points), cast(LIGHT), cast(vertices)[jnp.asarray(faces)], cast(bias), cast(width),
         jnp.asarray(valid), SEARCH_CAPS, SEARCH_SLOTS)
     total = int(total)
@@ -94,12 +115,16 @@ def _search_against_formula(points, valid, vertices, faces, bias, width, dtype):
 F64 = pytest.mark.slow
 
 
-@pytest.mark.parametrize("seed, width, dtype", [pytest.param(0, 1e-4, "float64", marks=F64),
-                                                (1, 1e-3, "float32"), (2, 1e-5, "float32")])
-def test_search_keeps_every_pair_the_formula_keeps(x64, seed, width, dtype):
+@pytest.mark.parametrize("seed, width, dtype, levels", [
+    pytest.param(0, 1e-4, "float64", 2, marks=F64), (1, 1e-3, "float32", 2),
+    (2, 1e-5, "float32", 2), (3, 1e-4, "float32", 3)])
+def test_search_keeps_every_pair_the_formula_keeps(x64, monkeypatch, seed, width, dtype,
+                                                   levels):
     """The search's cheap pre-tests drop no pair of coverage above 1e-4 (float64 formula;
-    in float32, none above 1.2e-4, off the cut's rounding)."""
-    must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype)
+    in float32, none above 1.2e-4, off the cut's rounding), with the two binnings of the
+    clutter's 320 faces and with the three of a larger mesh."""
+    must, missed = _search_against_formula(*_clutter(seed), BIAS, width, dtype,
+                                           _runner(levels, monkeypatch))
     assert must.sum() > 200  # the scene has shadows to find
     assert not np.any(missed), np.argwhere(missed)[:5]
 
@@ -183,15 +208,18 @@ def _terminator(subdivisions, seed):
     return points, np.ones(len(points), bool), vertices, faces
 
 
-@pytest.mark.parametrize("subdivisions, seed, width, dtype", [
-    pytest.param(2, 0, 1e-4, "float64", marks=F64), (2, 1, 1e-3, "float32")])
-def test_search_keeps_the_terminators_pairs(x64, subdivisions, seed, width, dtype):
+@pytest.mark.parametrize("subdivisions, seed, width, dtype, levels", [
+    pytest.param(2, 0, 1e-4, "float64", 2, marks=F64), (2, 1, 1e-3, "float32", 2),
+    (2, 2, 1e-4, "float32", 3)])
+def test_search_keeps_the_terminators_pairs(x64, monkeypatch, subdivisions, seed, width,
+                                            dtype, levels):
     """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
     that the formula keeps: the receiver's neighbours, whose planes pass next to the point,
-    are the pairs that the plane pre-test decides (float32: above 1.2e-4, as above)."""
+    are the pairs that the plane pre-test decides (float32: above 1.2e-4, as above), with
+    two binnings and with three, whose last holds the neighbours."""
     bias = 1e-4 * 2 * np.sqrt(3)  # the default rule: 1e-4 of the bounding box's diagonal
     must, missed = _search_against_formula(*_terminator(subdivisions, seed), bias, width,
-                                           dtype)
+                                           dtype, _runner(levels, monkeypatch))
     assert must.sum() > 300, must.sum()  # the terminator shadows itself
     assert not np.any(missed), np.argwhere(missed)[:5]
 
