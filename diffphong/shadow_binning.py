@@ -41,7 +41,8 @@ GRID = 96
 FINE_GRID = 128
 #: the tiles per side of the soft binning of the full margin, whose boxes are wide already:
 #: coarser tiles sort fewer pairs, for more tests of the far occluders (the ball on the
-#: ground at 256x256: 250k pairs at 64, against 169k at 48, for a 4% faster frame)
+#: ground at 256x256, in `light_frame`: 250k pairs at 64, against 169k at 48, for a 4%
+#: faster visibility forward+backward)
 SOFT_GRID = 64
 #: levels of the distance bounds that order each tile's triangles
 BOUND_LEVELS = (1 << 15) - 1
@@ -88,10 +89,11 @@ NEAR_GRID = 64
 #: the share of the wide triangles' capacity that each soft binning has, as divisors; each
 #: level's need is reported times its divisor, so that the one capacity fits every level (a
 #: narrower margin leaves fewer triangles across cube faces: the ball on the ground at
-#: 256x256 in the world's axes, 7,640, 2,244 and 841). The pairs, whose tiles are finer at the nearer levels, are
-#: not always fewer there (473,689, 207,888 and 106,363 on that ball, then; 42,800, 92,318 and
-#: 244,523 among the large triangles of tests/test_soft_shadow_search.py): the first level
-#: has the `pairs` capacity, the nearer ones share their own (`near`)
+#: 256x256 in the world's axes, 7,640, 2,244 and 841). The pairs, whose tiles are finer at
+#: the nearer levels, are not always fewer there (473,689, 207,888 and 106,363 on that ball,
+#: then; 42,800, 92,318 and 244,523 among the large triangles of
+#: tests/test_soft_shadow_search.py): the first level has the `pairs` capacity, the nearer
+#: ones share their own (`near`)
 SOFT_SHARES = (1, 4, 8)
 
 
@@ -224,8 +226,8 @@ def light_frame(dirs, xp=jnp):
     3) from the light: the rotation that turns the mean of the unit directions to their
     centroids (triangles of no area left out) onto the nearer of the +z and -z axes, so that
     a compact scene lies around one cube face's centre. There few triangles cross a face's
-    border, where they take the general path (`face_boxes`, whose boxes are wider), and no
-    tile is narrowed by the projection: the ball on the ground at 256x256, seen from (2, 2, 3),
+    border, where they take the general path (`face_boxes`, whose boxes are wider), and the
+    projection's tiles are widest: the ball on the ground at 256x256, seen from (2, 2, 3),
     needs 169k pairs and 16 wide triangles for the full soft margin, against 474k and 7,640
     in the world's axes. The identity where that mean is short (triangles all around the
     light). Any orientation bins exactly (points and triangles are turned alike); only the
