@@ -228,8 +228,8 @@ def light_frame(dirs, xp=jnp):
     a compact scene lies around one cube face's centre. There few triangles cross a face's
     border, where they take the general path (`face_boxes`, whose boxes are wider), and the
     projection's tiles are widest: the ball on the ground at 256x256, seen from (2, 2, 3),
-    needs 169k pairs and 16 wide triangles for the full soft margin, against 474k and 7,640
-    in the world's axes. The identity where that mean is short (triangles all around the
+    needs 169k pairs and 16 wide triangles for the full soft margin at 48 tiles a side,
+    against 474k and 7,640 in the world's axes. The identity where that mean is short (triangles all around the
     light). Any orientation bins exactly (points and triangles are turned alike); only the
     cost depends on it. NumPy (host counts) or JAX; no gradient is needed of it."""
     a, b, c = dirs[:, 0], dirs[:, 1], dirs[:, 2]
@@ -244,10 +244,9 @@ def light_frame(dirs, xp=jnp):
     # Rodrigues' rotation of m onto t = (0, 0, +-1): I + K + K^2 / (1 + m.t), K the cross
     # product by m x t; m.t = |m_z| >= 0 keeps the division away from 0
     sign = xp.where(m[2] >= 0, 1.0, -1.0)
-    v = (m[1] * sign, -m[0] * sign, 0.0 * m[0])
-    zero = 0.0 * m[0]
-    k = xp.stack([xp.stack([zero, -v[2], v[1]]), xp.stack([v[2], zero, -v[0]]),
-                  xp.stack([-v[1], v[0], zero])])
+    vx, vy, zero = m[1] * sign, -m[0] * sign, 0.0 * m[0]  # m x t = (vx, vy, 0)
+    k = xp.stack([xp.stack([zero, zero, vy]), xp.stack([zero, zero, -vx]),
+                  xp.stack([-vy, vx, zero])])
     frame = xp.eye(3, dtype=dirs.dtype) + k + (k @ k) / (1.0 + xp.abs(m[2]))
     return xp.where(ok, frame, xp.eye(3, dtype=dirs.dtype))
 

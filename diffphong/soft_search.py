@@ -111,11 +111,11 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
         s_points, valid, s_light, s_tri, s_bias, margin, shares[0], True,
         upto=cut_of(levels[1][0]))
     all_bins, bases, ends, cuts = [bins], [first], [count], [jnp.zeros_like(d)]
+    turned_tri, turned_q = in_frame(s_tri - s_light, frame), in_frame(q_all, frame)
     for i, (fraction, scale, grid) in enumerate(levels[1:], 1):
         capacity, wide_capacity = shares[i]
-        level = bin_faces(in_frame(s_tri - s_light, frame), margin * scale, capacity,
-                          wide_capacity, True, grid)
-        tile = point_tiles(in_frame(q_all, frame), grid)
+        level = bin_faces(turned_tri, margin * scale, capacity, wide_capacity, True, grid)
+        tile = point_tiles(turned_q, grid)
         start_i = level.start[tile]
         in_tile = jnp.where(valid, level.count[tile], 0)
         cut = cut_of(fraction)(d, limit)

@@ -35,8 +35,9 @@ BLOCK = 1 << 15
 OPAQUE_SUM = 30.0
 #: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
 #: `slots` (the exact test keeps 30% of the listed pairs of the ball on the ground at
-#: 256x256, 28% at 64x64): its gathers and scatters cost as much as its length, and a
-#: third instead of a half took 7% off that frame's forward+backward
+#: 256x256, 28% at 64x64): its gathers and scatters cost as much as its length; a third
+#: instead of a half took that frame's forward+backward with shadows from 0.98 to 0.93 of
+#: the previous code's, timed side by side
 KEPT_RATIO = 3
 
 
