@@ -265,10 +265,21 @@ def _major_face(q, xp):
     """The cube face of directions q (..., 3): the largest axis (the lower axis on a tie),
     its sign (+ first on a tie, the face 2 axis + (negative))."""
     a = xp.abs(q)
-    axis = xp.where((a[..., 0] >= a[..., 1]) & (a[..., 0] >= a[..., 2]), 0,
-                    xp.where(a[..., 1] >= a[..., 2], 1, 2))
-    major = xp.take_along_axis(q, axis[..., None], -1)[..., 0]
-    return (2 * axis + (major < 0)).astype(np.int32)
+    on_x = (a[..., 0] >= a[..., 1]) & (a[..., 0] >= a[..., 2])
+    on_y = ~on_x & (a[..., 1] >= a[..., 2])
+    major = xp.where(on_x, q[..., 0], xp.where(on_y, q[..., 1], q[..., 2]))
+    return (xp.where(on_x, 0, xp.where(on_y, 2, 4)) + (major < 0)).astype(np.int32)
+
+
+def _in_face_frame(q, face, xp):
+    """Directions q (..., 3) in the frames of cube faces `face` (broadcast against q's
+    leading axes): x, y, z (`_FRAME_AXES`, z > 0 inside the face), chosen by selects (XLA's
+    CPU gather of the same components, take_along_axis, costs several times as much)."""
+    axis = face // 2
+    pick = lambda a, b, c: xp.where(axis == 0, q[..., a], xp.where(axis == 1, q[..., b],  # noqa: E731
+                                                                   q[..., c]))
+    z = pick(0, 1, 2)
+    return pick(1, 2, 0), pick(2, 0, 1), xp.where(face % 2 == 1, -z, z)
 
 
 def _fast_boxes(dirs, margin, xp, grid=GRID, soft=False):
@@ -279,9 +290,7 @@ def _fast_boxes(dirs, margin, xp, grid=GRID, soft=False):
     shrink = 1.0 - SLACK - 4.0 * margin
     pad = SLACK + 4.0 * margin
     face = _major_face(dirs[:, 0], xp)  # (F,)
-    idx = xp.asarray(_FRAME_AXES)[face][:, None, :] + xp.zeros(dirs.shape, np.int32)
-    frame = xp.take_along_axis(dirs, idx, -1) * xp.asarray(_FRAME_SIGNS, dirs.dtype)[face][:, None, :]
-    x, y, z = frame[..., 0], frame[..., 1], frame[..., 2]
+    x, y, z = _in_face_frame(dirs, face[:, None], xp)  # (F, 3) each
     fast = xp.all((z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z), -1)
     safe = xp.where(fast[:, None], z, 1.0)
     u, v = x / safe, y / safe
@@ -343,10 +352,10 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
         per_face = pair_count(*box, fast & keep, xp=np).astype(np.int64)
         per_face[wide_faces] += pair_count(*general, xp=np).sum(0)
         # the big list takes the first BIG_SLOTS in the device's order: those inside one cube
-        # face, then the others, each nearest first
+        # face, then the others, each nearest first (soft) or in the mesh's order (hard)
         bound = distance_bounds(dirs, np)
         level = np.floor(bound / max(bound.max(initial=0.0), 1e-30) * BOUND_LEVELS)
-        near_first = np.argsort(level, kind="stable")
+        near_first = np.argsort(level, kind="stable") if soft else np.arange(len(level))
         ranked = np.concatenate([per_face[near_first][fast[near_first]],
                                  per_face[near_first][wide_faces[near_first]]])
         big = ranked[ranked > BIG_TILES][:BIG_SLOTS]
@@ -371,8 +380,9 @@ def _sort_tile_pairs(tile: Array, rank: Array, tile_max: int, rank_max: int):
 
 
 class Bins(eqx.Module):
-    """Triangles binned around one light: per tile its run in the sorted pairs, nearest
-    first: the `face` of each pair and its `bound` (ascending in each run)."""
+    """Triangles binned around one light: per tile its run in the sorted pairs (nearest
+    first for soft shadows, in the mesh's order for hard ones): the `face` of each pair and
+    its `bound` (ascending in each run where nearest first)."""
     start: Array  # (tiles + 1,)
     count: Array  # (tiles + 1,)
     face: Array  # (pairs,)
@@ -390,19 +400,28 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     tiles of `grid` per cube-face side (default `grid_for`); where `keep` (F,) is given,
     of those it keeps only."""
     num_faces = dirs.shape[0]
-    # nearest first, by a bound rounded down to 1 / 2^16 of the largest (still a lower bound,
-    # and ascending in rank): one sort of packed int32 keys, not an argsort of floats
     bound = distance_bounds(dirs)
-    top = jnp.maximum(jnp.max(bound), 1e-30)
-    level = jnp.clip(jnp.floor(bound / top * BOUND_LEVELS), 0, BOUND_LEVELS).astype(jnp.int32)
-    level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32), BOUND_LEVELS,
-                               num_faces - 1)
-    dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
+    if soft:
+        # nearest first (the soft search takes a point's nearer triangles by levels), by a
+        # bound rounded down to 1 / 2^16 of the largest (still a lower bound, and ascending
+        # in rank): one sort of packed int32 keys, not an argsort of floats
+        top = jnp.maximum(jnp.max(bound), 1e-30)
+        level = jnp.clip(jnp.floor(bound / top * BOUND_LEVELS), 0,
+                         BOUND_LEVELS).astype(jnp.int32)
+        level, order = _sort_pairs(level, jnp.arange(num_faces, dtype=jnp.int32),
+                                   BOUND_LEVELS, num_faces - 1)
+        dirs, bound = dirs[order], level.astype(dirs.dtype) * (top / BOUND_LEVELS)
+    else:
+        # hard shadows test all of a tile's triangles, in the mesh's order (closed meshes'
+        # far sides are not binned, so few lie beyond a point: the order would cost more than
+        # the tests it saves, 2.3 of 14.7 ms on the bench's ball on the ground)
+        order = None
+    face_of = (lambda rank: rank) if order is None else (lambda rank: order[rank])  # noqa: E731
     grid = grid or grid_for(num_faces, soft)
     cube, box, fast = _fast_boxes(dirs, margin, jnp, grid, soft)
     wide_mask = ~fast
     if keep is not None:
-        keep = keep[order]
+        keep = keep if order is None else keep[order]
         fast, wide_mask = fast & keep, wide_mask & keep
     wide_needed = jnp.sum(wide_mask)
     (wide,) = jnp.nonzero(wide_mask, size=wide_capacity, fill_value=0)
@@ -445,6 +464,6 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     needed = jnp.zeros(num_tiles + 1, jnp.int32).at[tile].add(1, indices_are_sorted=True)
     needed = needed.at[num_tiles].set(0)
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
-    return Bins(start=start, count=needed, face=order[rank], bound=bound[rank],
-                needed=total, wide_needed=wide_needed, big_face=order[big],
+    return Bins(start=start, count=needed, face=face_of(rank), bound=bound[rank],
+                needed=total, wide_needed=wide_needed, big_face=face_of(big),
                 big_bound=bound[big], big_used=big_used)

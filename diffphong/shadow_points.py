@@ -1,6 +1,7 @@
 """The shadow rays' side of the light's view (diffphong/shadows.py): each point's tile
 (`point_tiles`), what both shadow loops need of a point (`points_setup`: its direction and
-distance, its tile's run of triangles and how many of them are nearer than it, `nearer`),
+distance, its tile's run of triangles and, for soft shadows, how many of them are nearer
+than it, `nearer`),
 and the points ordered by that work (`by_work`)."""
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from .raster import _sort_pairs
-from .shadow_binning import (CHUNK, GRID, _FRAME_AXES, _FRAME_SIGNS, _major_face, _tile,
+from .shadow_binning import (CHUNK, GRID, _in_face_frame, _major_face, _tile,
                              bin_faces, grid_for, in_frame, light_frame)
 
 
@@ -18,13 +19,11 @@ def point_tiles(q: Array, grid: int = GRID) -> Array:
     """The tile of each direction q (N, 3) from the light: its cube face and the tile of
     (u, v) on it."""
     face = _major_face(q, jnp)
-    frame = jnp.take_along_axis(q, jnp.asarray(_FRAME_AXES)[face], -1) * \
-        jnp.asarray(_FRAME_SIGNS, q.dtype)[face]
-    z = frame[:, 2]
+    x, y, z = _in_face_frame(q, face, jnp)
     safe = jnp.where(z > 0, z, 1.0)
     ok = jnp.ones(z.shape, bool)
     tile = lambda w: _tile(jnp.clip(w / safe, -1, 1), ok, jnp, grid)
-    return (face * grid + tile(frame[:, 1])) * grid + tile(frame[:, 0])
+    return (face * grid + tile(y)) * grid + tile(x)
 
 
 def by_work(counts: Array):
@@ -45,9 +44,10 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
                  keep=None):
     """What both loops need: the bins, each point's direction q and distance d from the
     light, its tile's start, the distance within which a triangle may shade it, which points
-    are tested at all, each point's count of candidates: its tile's triangles nearer than
-    that distance (`nearer`), or than `upto` (per point, at most that distance) where given,
-    for the loops test no others; and the cube map's orientation, in which points and
+    are tested at all, each point's count of candidates: for soft shadows its tile's
+    triangles nearer than that distance (`nearer`), or than `upto` (per point, at most that
+    distance) where given, for the loop tests no others; for hard ones all its tile's (bins
+    in the mesh's order, `bin_faces`); and the cube map's orientation, in which points and
     triangles are binned (q and d are the world's): for soft shadows `light_frame`, whose
     face centre holds a compact scene; for hard ones (None) the world's axes, whose tiles
     are narrower off a face's centre: turned, the hard ball on the ground at 256x256 took
@@ -63,8 +63,9 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     limit = (d - bias) * (1.0 + 1e-5) + 1e-30  # rounding of the bounds: never too few
     first = bins.start[tile]
     valid = valid & (d > 2 * bias)
-    counts = nearer(bins, first, jnp.where(valid, bins.count[tile], 0),
-                    limit if upto is None else upto(d, limit), capacity)
+    counts = jnp.where(valid, bins.count[tile], 0)
+    if soft:
+        counts = nearer(bins, first, counts, limit if upto is None else upto(d, limit), capacity)
     return bins, q, d, first, limit, valid, counts, frame
 
 

@@ -104,34 +104,37 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
     big = _big_hits(bins, points, valid, direction, d, limit, bias, table)
     # a point a big triangle shadows needs no tile test
     order, work, chunk_max = by_work(jnp.where(big, 0, counts))
+    # the points' rays in that order, as rows (one gather, not one a chunk and component)
+    rays = jnp.concatenate([points, direction, (d - bias)[:, None]], 1)[order]
+    base_all = first[order]
 
     def one_chunk(c, hit):
-        ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
+        row = jax.lax.dynamic_slice(rays, (c * CHUNK, jnp.int32(0)), (CHUNK, 7)).T
         cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
-        base = first[ids]
-        origin = [points[ids, i] for i in range(3)]
-        dirn = [direction[ids, i] for i in range(3)]
-        hi = d[ids] - bias
+        base = jax.lax.dynamic_slice(base_all, (c * CHUNK,), (CHUNK,))
+        origin, dirn, hi = row[:3], row[3:6], row[6]
 
         def one(state):
             j, acc, _ = state
-            # every one of a point's first `cnt` triangles is near enough (`_nearer`)
             live = j < cnt
             face = bins.face[jnp.minimum(base + j, capacity - 1)]
             acc = acc | (live & _segment_hits(origin, dirn, bias, hi,
                                               [table[face, i] for i in range(9)]))
             return j + 1, acc, jnp.any(live & ~acc)
 
-        # until every point of the chunk is shadowed or has no nearer triangle left
+        # until every point of the chunk is shadowed or has no triangle left
         _, chunk_hit, _ = jax.lax.while_loop(
             lambda s: (s[0] < chunk_max[c]) & s[2], one,
             (jnp.int32(0), jnp.zeros(CHUNK, bool), jnp.bool_(True)))
-        return hit.at[ids].max(chunk_hit)
+        return jax.lax.dynamic_update_slice(hit, chunk_hit, (c * CHUNK,))
 
-    hit = big
+    last = chunk_max.shape[0] - 1
     _, hit = jax.lax.while_loop(
-        lambda s: (s[0] < chunk_max.shape[0]) & (chunk_max[jnp.minimum(s[0], chunk_max.shape[0] - 1)] > 0),
-        lambda s: (s[0] + 1, one_chunk(s[0], s[1])), (jnp.int32(0), hit))
+        lambda s: (s[0] <= last) & (chunk_max[jnp.minimum(s[0], last)] > 0),
+        lambda s: (s[0] + 1, one_chunk(s[0], s[1])),
+        (jnp.int32(0), jnp.zeros(order.shape, bool)))
+    # back in the points' order (the padding's copies of point 0 hit nothing)
+    hit = big.at[order].max(hit)
     return hit, (bins.needed, bins.wide_needed)
 
 
