@@ -252,8 +252,10 @@ def light_frame(dirs, xp=jnp):
 
 
 def in_frame(x, frame):
-    """Directions x (..., 3) in the light's cube-map frame (`light_frame`)."""
-    return x @ frame.T
+    """Directions x (..., 3) in the light's cube-map frame (`light_frame`): x @ frame.T, as
+    products and sums (XLA's CPU dot of a (N, 3) by a (3, 3) took 3 times as long)."""
+    return (x[..., None, 0] * frame[:, 0] + x[..., None, 1] * frame[:, 1]
+            + x[..., None, 2] * frame[:, 2])
 
 
 def _tile(w, ok, xp, grid=GRID):

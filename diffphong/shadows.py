@@ -52,9 +52,18 @@ from .soft_shadows import soft_visibility  # noqa: F401
 def _segment_hits(origin, direction, lo, hi, tri):
     """The page's test: does the ray origin + t direction meet the triangle (corners tri,
     9 arrays of (N,)) for lo < t < hi, either side? Zero-area triangles never do."""
+    return _edge_hits(origin, direction, lo, hi, *_edges(tri))
+
+
+def _edges(tri):
+    """A triangle's first corner and its two edges from it (3 arrays each), of its corners
+    (9 arrays)."""
     v0 = tri[0:3]
-    e1 = [tri[3 + i] - v0[i] for i in range(3)]
-    e2 = [tri[6 + i] - v0[i] for i in range(3)]
+    return v0, [tri[3 + i] - v0[i] for i in range(3)], [tri[6 + i] - v0[i] for i in range(3)]
+
+
+def _edge_hits(origin, direction, lo, hi, v0, e1, e2):
+    """`_segment_hits` of the triangle of corner v0 and edges e1, e2 (3 arrays each)."""
     dx, dy, dz = direction
     p = (dy * e2[2] - dz * e2[1], dz * e2[0] - dx * e2[2], dx * e2[1] - dy * e2[0])
     det = e1[0] * p[0] + e1[1] * p[1] + e1[2] * p[2]
@@ -107,6 +116,10 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
     # the points' rays in that order, as rows (one gather, not one a chunk and component)
     rays = jnp.concatenate([points, direction, (d - bias)[:, None]], 1)[order]
     base_all = first[order]
+    # each pair's triangle as its corner and edges, once (not a gather of its face, then of
+    # its corners, at every step)
+    corner, e1, e2 = _edges(list(table[bins.face].T))
+    pair_edges = jnp.stack(corner + e1 + e2)  # (9, pairs)
 
     def one_chunk(c, hit):
         row = jax.lax.dynamic_slice(rays, (c * CHUNK, jnp.int32(0)), (CHUNK, 7)).T
@@ -117,9 +130,9 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
         def one(state):
             j, acc, _ = state
             live = j < cnt
-            face = bins.face[jnp.minimum(base + j, capacity - 1)]
-            acc = acc | (live & _segment_hits(origin, dirn, bias, hi,
-                                              [table[face, i] for i in range(9)]))
+            at = jnp.minimum(base + j, capacity - 1)
+            w = [pair_edges[i, at] for i in range(9)]
+            acc = acc | (live & _edge_hits(origin, dirn, bias, hi, w[0:3], w[3:6], w[6:9]))
             return j + 1, acc, jnp.any(live & ~acc)
 
         # until every point of the chunk is shadowed or has no triangle left
