@@ -29,8 +29,12 @@ import numpy as np
 from .soft_coverage import block_terms, chosen_block_terms
 from .soft_search import search
 
-#: pairs per step of the exact and the differentiable passes (`_exact_keep`, `kept_sums`)
-BLOCK = 1 << 15
+#: pairs per step of the exact and the differentiable passes (`_exact_keep`, `kept_sums`):
+#: the steps past a list's end are skipped, so a list computes fewer than a block of pairs
+#: beyond it (the ball on the ground at 64x64, 46,839 listed pairs of 65,536 slots and a
+#: kept list of 21,845: the forward+backward with shadows 2.23 -> 1.97 times the one
+#: without, against steps of 32,768, side by side; 2.81 -> 2.72 at 256x256)
+BLOCK = 1 << 13
 #: the sum of `softplus` terms above which the visibility (exp(-sum), below 1e-13) is 0
 OPAQUE_SUM = 30.0
 #: the differentiable pass's list of kept pairs holds a KEPT_RATIO-th of the search's
