@@ -26,18 +26,19 @@ def point_tiles(q: Array, grid: int = GRID) -> Array:
     return (face * grid + tile(y)) * grid + tile(x)
 
 
-def by_work(counts: Array):
-    """Points ordered by their count of candidates, busiest first, padded to whole chunks,
-    and each chunk's largest count (0 for the chunks with nothing to test, which come last)."""
+def by_work(counts: Array, chunk: int = CHUNK):
+    """Points ordered by their count of candidates, busiest first, padded to whole chunks
+    of `chunk`, and each chunk's largest count (0 for the chunks with nothing to test, which
+    come last)."""
     n = counts.shape[0]
-    chunks = -(-n // CHUNK)
+    chunks = -(-n // chunk)
     top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
     _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
                            top, n - 1)
-    pad = chunks * CHUNK - n
+    pad = chunks * chunk - n
     order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
     work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
-    return order, work, jnp.max(work.reshape(chunks, CHUNK), 1)
+    return order, work, jnp.max(work.reshape(chunks, chunk), 1)
 
 
 def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None,

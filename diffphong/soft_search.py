@@ -72,20 +72,34 @@ PLANE_SLACK = 1e-3
 
 
 def _ranks(take):
-    """Each lane's count of taking lanes before it (CHUNK,), and their total: a prefix sum by
+    """Each lane's count of taking lanes before it (chunk,), and their total: a prefix sum by
     32-lane words and population counts (XLA's CPU cumsum of 4,096 lanes costs 4 times)."""
     words = jnp.sum(jnp.left_shift(take.reshape(-1, 32).astype(jnp.uint32), _SHIFTS), 1,
                     dtype=jnp.uint32)
     per_word = jax.lax.population_count(words).astype(jnp.int32)
     before = jnp.cumsum(per_word, dtype=jnp.int32) - per_word
     word, lane = jnp.repeat(words, 32), jnp.repeat(before, 32)
-    return (lane + jax.lax.population_count(word & _BELOW).astype(jnp.int32),
+    return (lane + jax.lax.population_count(word & _BELOW[:take.shape[0]]).astype(jnp.int32),
             jnp.sum(per_word, dtype=jnp.int32))
 
 
 _SHIFTS = np.arange(32, dtype=np.uint32)
 _BELOW = np.tile((np.uint64(1) << _SHIFTS.astype(np.uint64)) - np.uint64(1), CHUNK // 32
                  ).astype(np.uint32)
+
+
+def search_chunk(num_points: int) -> int:
+    """The points tested together in one step of the search: CHUNK, half as many for a
+    frame of up to SMALL_FRAME points (fewer of its lanes idle beside its busiest points)."""
+    return CHUNK // 2 if num_points <= SMALL_FRAME else CHUNK
+
+
+#: the points of a frame small enough for the search's half chunks (`search_chunk`): the
+#: ball on the ground at 64x64 (32,768 points, 8,428 tested) runs 172 steps of 2,048 lanes
+#: instead of 132 of 4,096, its forward+backward with shadows 1.99 -> 1.85 times the one
+#: without, side by side; at 256x256 (524,288 points) half chunks would run 7,621 steps
+#: instead of 4,219 for 10% fewer lanes
+SMALL_FRAME = 1 << 16
 
 
 def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
@@ -131,7 +145,8 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     faces = jnp.concatenate([b.face for b in all_bins])
     # valid points first (those with no binned triangle still test the big ones): work is
     # one more than a valid point's count, and chunks with no valid point are skipped
-    order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0))
+    chunk = search_chunk(num_points)
+    order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0), chunk)
     table = cone_table(s_tri, s_light)
     half_chord = 0.5 * jnp.sqrt(s_width * COVERAGE_LOGIT)  # of the margin where s = 1
     tan_a = 2.0 * half_chord * (1.0 + PLANE_SLACK)  # the cone seen from a point
@@ -144,16 +159,16 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     big_face = jnp.concatenate([b.big_face for b in all_bins])[big_slot]
     big_bound = jnp.concatenate([b.big_bound for b in all_bins])[big_slot]
     big_level = (big_slot // BIG_SLOTS).astype(jnp.int32)
-    lanes = jnp.arange(CHUNK)
+    lanes = jnp.arange(chunk)
 
     def one_chunk(c, state):
-        ids = jax.lax.dynamic_slice(order, (c * CHUNK,), (CHUNK,))
-        cnt = jnp.maximum(jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,)) - 1, 0)
-        pad = c * CHUNK + lanes >= num_points  # whole chunks: the last may hold copies of 0
+        ids = jax.lax.dynamic_slice(order, (c * chunk,), (chunk,))
+        cnt = jnp.maximum(jax.lax.dynamic_slice(work, (c * chunk,), (chunk,)) - 1, 0)
+        pad = c * chunk + lanes >= num_points  # whole chunks: the last may hold copies of 0
         ok_point = valid[ids] & ~pad
         end = [e[ids] for e in ends]  # the j-th candidate is of the first level j < end
         base = [b[ids] - (e if i else 0) for i, (b, e) in enumerate(zip(bases, [0] + end))]
-        cut = jnp.stack([x[ids] for x in cuts])  # (levels + 1, CHUNK)
+        cut = jnp.stack([x[ids] for x in cuts])  # (levels + 1, chunk)
         q = [q_all[ids, i] for i in range(3)]
         qh = _unit(q)
         dist = d[ids]
