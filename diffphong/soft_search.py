@@ -71,6 +71,14 @@ COS_SLACK = 1e-5
 PLANE_SLACK = 1e-3
 
 
+#: the points tested together in one step of the search, half the hard shadows' CHUNK: the
+#: ball on the ground at 64x64 (32,768 points, 8,428 tested) runs 172 steps of 2,048 lanes
+#: instead of 132 of 4,096, its forward+backward with shadows 1.99 -> 1.85 times the one
+#: without, side by side; at 256x256, 7,621 steps instead of 4,219 for 10% fewer lanes,
+#: 2.98 -> 2.84
+SEARCH_CHUNK = CHUNK // 2
+
+
 def _ranks(take):
     """Each lane's count of taking lanes before it (chunk,), and their total: a prefix sum by
     32-lane words and population counts (XLA's CPU cumsum of 4,096 lanes costs 4 times)."""
@@ -79,27 +87,13 @@ def _ranks(take):
     per_word = jax.lax.population_count(words).astype(jnp.int32)
     before = jnp.cumsum(per_word, dtype=jnp.int32) - per_word
     word, lane = jnp.repeat(words, 32), jnp.repeat(before, 32)
-    return (lane + jax.lax.population_count(word & _BELOW[:take.shape[0]]).astype(jnp.int32),
+    return (lane + jax.lax.population_count(word & _BELOW).astype(jnp.int32),
             jnp.sum(per_word, dtype=jnp.int32))
 
 
 _SHIFTS = np.arange(32, dtype=np.uint32)
-_BELOW = np.tile((np.uint64(1) << _SHIFTS.astype(np.uint64)) - np.uint64(1), CHUNK // 32
+_BELOW = np.tile((np.uint64(1) << _SHIFTS.astype(np.uint64)) - np.uint64(1), SEARCH_CHUNK // 32
                  ).astype(np.uint32)
-
-
-def search_chunk(num_points: int) -> int:
-    """The points tested together in one step of the search: CHUNK, half as many for a
-    frame of up to SMALL_FRAME points (fewer of its lanes idle beside its busiest points)."""
-    return CHUNK // 2 if num_points <= SMALL_FRAME else CHUNK
-
-
-#: the points of a frame small enough for the search's half chunks (`search_chunk`): the
-#: ball on the ground at 64x64 (32,768 points, 8,428 tested) runs 172 steps of 2,048 lanes
-#: instead of 132 of 4,096, its forward+backward with shadows 1.99 -> 1.85 times the one
-#: without, side by side; at 256x256 (524,288 points) half chunks would run 7,621 steps
-#: instead of 4,219 for 10% fewer lanes
-SMALL_FRAME = 1 << 16
 
 
 def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
@@ -145,7 +139,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     faces = jnp.concatenate([b.face for b in all_bins])
     # valid points first (those with no binned triangle still test the big ones): work is
     # one more than a valid point's count, and chunks with no valid point are skipped
-    chunk = search_chunk(num_points)
+    chunk = SEARCH_CHUNK
     order, work, chunk_max = by_work(jnp.where(valid, counts + 1, 0), chunk)
     table = cone_table(s_tri, s_light)
     half_chord = 0.5 * jnp.sqrt(s_width * COVERAGE_LOGIT)  # of the margin where s = 1
