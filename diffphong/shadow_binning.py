@@ -355,9 +355,12 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
         per_face[wide_faces] += pair_count(*general, xp=np).sum(0)
         # the big list takes the first BIG_SLOTS in the device's order: those inside one cube
         # face, then the others, each nearest first (soft) or in the mesh's order (hard)
-        bound = distance_bounds(dirs, np)
-        level = np.floor(bound / max(bound.max(initial=0.0), 1e-30) * BOUND_LEVELS)
-        near_first = np.argsort(level, kind="stable") if soft else np.arange(len(level))
+        if soft:
+            bound = distance_bounds(dirs, np)
+            level = np.floor(bound / max(bound.max(initial=0.0), 1e-30) * BOUND_LEVELS)
+            near_first = np.argsort(level, kind="stable")
+        else:
+            near_first = np.arange(faces.shape[0])
         ranked = np.concatenate([per_face[near_first][fast[near_first]],
                                  per_face[near_first][wide_faces[near_first]]])
         big = ranked[ranked > BIG_TILES][:BIG_SLOTS]

@@ -52,7 +52,8 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     triangles are binned (q and d are the world's): for soft shadows `light_frame`, whose
     face centre holds a compact scene; for hard ones (None) the world's axes, whose tiles
     are narrower off a face's centre: turned, the hard ball on the ground at 256x256 took
-    8% longer. Only the triangles `keep` keeps are binned, where given."""
+    13.3 against 11.3 ms (`hard_occluded`, side by side). Only the triangles `keep` keeps
+    are binned, where given."""
     capacity, wide_capacity = caps
     dirs = tri - light_position
     frame = light_frame(dirs) if soft else None
