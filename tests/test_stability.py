@@ -27,6 +27,7 @@ as well as the rest):
   elsewhere below 2e-4).
 """
 
+import json
 import warnings
 
 import equinox as eqx
@@ -37,6 +38,7 @@ import pytest
 
 import diffphong
 from diffphong.raster import Capacities
+import reference
 from scenes import icosphere, material, scene_dict, write_scene
 
 EYE = np.array([0.0, 0.3, 3.5])
@@ -291,6 +293,21 @@ def write_shadow_scene(folder):
 EDGE_ON = ("light-on-floor",)
 
 
+def _pixels_on_faces_around(path, corner):
+    """(H, W) bool, by the reference ray caster: the pixels whose visible face has `corner` as
+    a vertex. With the light at that vertex these faces are edge-on from it: the ray from a
+    point of one to the light lies in its plane (by the page it meets the face itself, which
+    Moller-Trumbore's determinant, rounding there, decides), so in hard mode whether such a
+    pixel is lit is decided by rounding (measured: 1 of the 4 pixels, lit in float32 only, by
+    0.23, on CI and here)."""
+    scene = reference.parse_scene(json.loads(path.read_text()), path.parent)
+    camera, triangles = scene.camera, scene.triangles
+    origins, directions = camera.rays(1)
+    nearest, _ = reference._intersect(origins, directions, triangles, camera.near, camera.far)
+    around = (np.abs(triangles - np.asarray(corner)).max(-1) < 1e-6).any(-1)
+    return ((nearest >= 0) & around[np.maximum(nearest, 0)]).reshape(camera.height, camera.width)
+
+
 def _light_at(position, k=None):
     def change(s):
         s = _set(s, lambda q: q.lights[0].position, position)
@@ -345,7 +362,8 @@ def test_shadow_hard_cases_finite(tmp_path, mode):
     coarse sphere's own terminator; zero-area faces. Images and gradients (every leaf) finite
     in float32 and float64, and the two precisions agree on the image (as above: at most 2% of
     pixels by more than 1e-4, none by more than 5e-3) except where the light lies in the
-    floor's plane (`EDGE_ON`). A light inside the closed sphere reaches nothing outside it in
+    floor's plane (`EDGE_ON`) and, in hard mode, on the faces around the vertex that holds the
+    light (`_pixels_on_faces_around`). A light inside the closed sphere reaches nothing outside it in
     hard mode (the image is that of the unlit scene); in soft mode only through the seams."""
     path, bottom = write_shadow_scene(tmp_path)
     runs = {x64: _shadow_run(path, bottom, mode, x64) for x64 in (False, True)}
@@ -354,10 +372,14 @@ def test_shadow_hard_cases_finite(tmp_path, mode):
             assert np.all(np.isfinite(image)), (mode, x64, name, "image")
             for i, g in enumerate(leaves):
                 assert np.all(np.isfinite(g)), (mode, x64, name, f"gradient leaf {i}")
+    edge_on = _pixels_on_faces_around(path, icosphere(1, 0.6)[0][0])
+    assert 0 < edge_on.sum() <= 8, edge_on.sum()  # the case does light its faces edge-on
     for name in runs[True]:
         diff = np.abs(runs[False][name][0] - runs[True][name][0]).max(-1)
         if name in EDGE_ON:
             continue
+        if mode == "hard" and name == "light-on-sphere-vertex-k0":
+            diff = diff[~edge_on]
         assert np.mean(diff > 1e-4) <= 0.02 and diff.max() <= 5e-3, (mode, name, diff.max())
     res = runs[True]
     inside = np.abs(res["light-inside-sphere"][0] - res["unlit"][0]).max(-1)
