@@ -386,12 +386,13 @@ def _sort_tile_pairs(tile: Array, rank: Array, tile_max: int, rank_max: int):
 
 class Bins(eqx.Module):
     """Triangles binned around one light: per tile its run in the sorted pairs (nearest
-    first for soft shadows, in the mesh's order for hard ones): the `face` of each pair and
-    its `bound` (ascending in each run where nearest first)."""
+    first for soft shadows, in the mesh's order for hard ones): the `face` of each pair and,
+    for soft shadows, its `bound` (ascending in each run)."""
     start: Array  # (tiles + 1,)
     count: Array  # (tiles + 1,)
     face: Array  # (pairs,)
-    bound: Array  # (pairs,) a lower bound of the distance from the light to the face
+    bound: Array | None  # (pairs,) a lower bound of the distance from the light to the
+    # face (soft shadows; None for hard ones)
     needed: Array  # () pairs needed
     wide_needed: Array  # () triangles of the general path
     big_face: Array  # (BIG_SLOTS,) the triangles tested by every point, not binned
@@ -405,8 +406,8 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     tiles of `grid` per cube-face side (default `grid_for`); where `keep` (F,) is given,
     of those it keeps only."""
     num_faces = dirs.shape[0]
-    bound = distance_bounds(dirs)
     if soft:
+        bound = distance_bounds(dirs)
         # nearest first (the soft search takes a point's nearer triangles by levels), by a
         # bound rounded down to 1 / 2^16 of the largest (still a lower bound, and ascending
         # in rank): one sort of packed int32 keys, not an argsort of floats
@@ -469,6 +470,9 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     needed = jnp.zeros(num_tiles + 1, jnp.int32).at[tile].add(1, indices_are_sorted=True)
     needed = needed.at[num_tiles].set(0)
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
-    return Bins(start=start, count=needed, face=face_of(rank), bound=bound[rank],
-                needed=total, wide_needed=wide_needed, big_face=face_of(big),
-                big_bound=bound[big], big_used=big_used)
+    # hard shadows need the bounds of the big triangles only (the tiles' runs are not
+    # searched by distance)
+    return Bins(start=start, count=needed, face=face_of(rank),
+                bound=bound[rank] if soft else None, needed=total, wide_needed=wide_needed,
+                big_face=face_of(big), big_used=big_used,
+                big_bound=bound[big] if soft else distance_bounds(dirs[big]))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from .raster import _sort_pairs
@@ -26,18 +27,53 @@ def point_tiles(q: Array, grid: int = GRID) -> Array:
     return (face * grid + tile(y)) * grid + tile(x)
 
 
-def by_work(counts: Array, chunk: int = CHUNK):
+#: pixels per side of the image blocks that `by_work` orders as one (16 pixels a block)
+BLOCK_SIDE = 4
+
+
+def image_blocks(shape: tuple[int, ...], side: int = BLOCK_SIDE) -> np.ndarray | None:
+    """The points of an image-shaped array (H, W, ...: flattened in C order) in blocks of
+    `side` x `side` pixels: a static (blocks, side * side * rest) array of their flat indices,
+    n (the number of points) where a block runs past the image's edge; None where the shape
+    is not an image's (fewer than two axes)."""
+    if len(shape) < 2:
+        return None
+    h, w, rest = shape[0], shape[1], int(np.prod(shape[2:], dtype=np.int64))
+    n = h * w * rest
+    hp, wp = -(-h // side) * side, -(-w // side) * side
+    grid = np.full((hp, wp, rest), n, np.int32)
+    grid[:h, :w] = np.arange(n, dtype=np.int32).reshape(h, w, rest)
+    return grid.reshape(hp // side, side, wp // side, side, rest).transpose(0, 2, 1, 3, 4) \
+        .reshape(-1, side * side * rest)
+
+
+def by_work(counts: Array, chunk: int = CHUNK, blocks: np.ndarray | None = None):
     """Points ordered by their count of candidates, busiest first, padded to whole chunks
     of `chunk`, and each chunk's largest count (0 for the chunks with nothing to test, which
-    come last)."""
+    come last). Given `blocks` (`image_blocks`), whole blocks are ordered by their largest
+    count instead (a sort of a sixteenth as many keys: neighbouring pixels see the light
+    through neighbouring tiles, so a block's counts are alike; the padding of a block at the
+    image's edge is point 0 with a count of 0)."""
     n = counts.shape[0]
-    chunks = -(-n // chunk)
-    top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
-    _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
-                           top, n - 1)
-    pad = chunks * chunk - n
+    if blocks is None:
+        top = (1 << max(1, 30 - int(n - 1).bit_length())) - 1  # the sort key packs both
+        _, order = _sort_pairs(top - jnp.minimum(counts, top), jnp.arange(n, dtype=jnp.int32),
+                               top, n - 1)
+        work = counts[order]
+    else:
+        counts_ext = jnp.concatenate([counts, jnp.zeros((1,), counts.dtype)])
+        top = (1 << max(1, 30 - int(blocks.shape[0] - 1).bit_length())) - 1
+        busiest = jnp.max(counts_ext[blocks], 1)
+        _, block_order = _sort_pairs(top - jnp.minimum(busiest, top),
+                                     jnp.arange(blocks.shape[0], dtype=jnp.int32),
+                                     top, blocks.shape[0] - 1)
+        order = jnp.asarray(blocks)[block_order].reshape(-1)
+        work = counts_ext[order]
+        order = jnp.where(order < n, order, 0)
+    chunks = -(-order.shape[0] // chunk)
+    pad = chunks * chunk - order.shape[0]
     order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
-    work = jnp.concatenate([counts[order[:n]], jnp.zeros((pad,), counts.dtype)])
+    work = jnp.concatenate([work, jnp.zeros((pad,), counts.dtype)])
     return order, work, jnp.max(work.reshape(chunks, chunk), 1)
 
 

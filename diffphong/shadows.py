@@ -41,7 +41,8 @@ from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable a
     BOUND_LEVELS, CHUNK, COVERAGE_LOGIT, COVERAGE_MIN, DEFAULT_SLOTS, GRID, MAX_WIDTH, SLACK,
     SLOTS_PER_POINT, Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces,
     default_bias, distance_bounds, face_boxes, host_needs, pair_count, soft_margin)
-from .shadow_points import by_work, nearer, point_tiles, points_setup  # noqa: F401
+from .shadow_points import (  # noqa: F401
+    by_work, image_blocks, nearer, point_tiles, points_setup)
 from .soft_coverage import coverage_terms, sharpening  # noqa: F401
 from .soft_shadows import soft_visibility  # noqa: F401
 
@@ -97,10 +98,11 @@ def _big_hits(bins, points, valid, direction, d, limit, bias, table):
 
 
 def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
-                  closed_ranges=()):
+                  closed_ranges=(), blocks=None):
     """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed;
     the triangles of closed objects (`closed_ranges`) facing away from it are not tested
-    (`shadow_faces`)."""
+    (`shadow_faces`). The points are ordered for the loop by blocks where `blocks` gives them
+    (`by_work`, `image_blocks`)."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
@@ -112,14 +114,15 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
     direction = -q / jnp.where(d > 0, d, 1.0)[:, None]
     big = _big_hits(bins, points, valid, direction, d, limit, bias, table)
     # a point a big triangle shadows needs no tile test
-    order, work, chunk_max = by_work(jnp.where(big, 0, counts))
+    order, work, chunk_max = by_work(jnp.where(big, 0, counts), blocks=blocks)
     # the points' rays in that order, as rows (one gather, not one a chunk and component)
     rays = jnp.concatenate([points, direction, (d - bias)[:, None]], 1)[order]
     base_all = first[order]
     # each pair's triangle as its corner and edges, once (not a gather of its face, then of
-    # its corners, at every step)
+    # its corners, at every step), a row a pair (gathered by rows, a step took 0.6 times as
+    # long as from one array a component)
     corner, e1, e2 = _edges(list(table[bins.face].T))
-    pair_edges = jnp.stack(corner + e1 + e2)  # (9, pairs)
+    pair_edges = jnp.stack(corner + e1 + e2, 1)  # (pairs, 9)
 
     def one_chunk(c, hit):
         row = jax.lax.dynamic_slice(rays, (c * CHUNK, jnp.int32(0)), (CHUNK, 7)).T
@@ -131,7 +134,7 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
             j, acc, _ = state
             live = j < cnt
             at = jnp.minimum(base + j, capacity - 1)
-            w = [pair_edges[i, at] for i in range(9)]
+            w = [pair_edges[at, i] for i in range(9)]
             acc = acc | (live & _edge_hits(origin, dirn, bias, hi, w[0:3], w[3:6], w[6:9]))
             return j + 1, acc, jnp.any(live & ~acc)
 
@@ -194,7 +197,7 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
         else:
             hit, need = hard_occluded(flat, ok, light.position, geometry.vertices,
                                       geometry.faces, shadows.bias, (pairs_cap, wide_cap),
-                                      closed_ranges(scene))
+                                      closed_ranges(scene), image_blocks(shape))
             vis = jnp.where(hit, 0.0, 1.0).astype(points.dtype)
             need = need + (jnp.int32(0), jnp.int32(0))
         needs = tuple(jnp.maximum(a, b) for a, b in zip(needs, need))

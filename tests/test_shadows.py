@@ -537,9 +537,12 @@ def test_skipping_far_sides_of_closed_meshes_keeps_every_shadow():
     points = np.concatenate([rng.uniform([-1.5, -0.5, -1.0], [1.5, 1.5, 2.4], (2500, 3)),
                              np.einsum("nk,nki->ni", w, on_surface)])
     bias = 1e-4
+    # the loop's points ordered by blocks, as those of an image of 50 x 80 (whose last blocks
+    # run past its edge; the shading modes of the reference tests order them one by one)
     occluded = jax.jit(lambda p, light: shadows.hard_occluded(
         p, jnp.ones(len(p), bool), light, jnp.asarray(vertices, jnp.float32),
-        jnp.asarray(faces), jnp.float32(bias), (1 << 19, 1 << 10), tuple(ranges)))
+        jnp.asarray(faces), jnp.float32(bias), (1 << 19, 1 << 10), tuple(ranges),
+        shadows.image_blocks((50, 80))))
     for light in ([1.3, 2.6, 0.4], [0.1, 0.2, 1.7], [0.6, 0.0, 1.6]):
         hit, (pairs, wide) = occluded(jnp.asarray(points, jnp.float32), jnp.asarray(light))
         assert pairs <= 1 << 19 and wide <= 1 << 10
@@ -549,6 +552,32 @@ def test_skipping_far_sides_of_closed_meshes_keeps_every_shadow():
                                  d - bias, tri).any(1)
         assert 0.1 < reference.mean() < 0.9
         assert np.sum(np.asarray(hit) != reference) <= 3, light
+
+
+def test_points_ordered_by_blocks_of_work():
+    """`image_blocks` by hand on a 5 x 6 image (blocks of 4 x 4, the edge's padded with the
+    point count); `by_work` by blocks lists every point with work exactly once, at its own
+    count, busiest blocks first (so each chunk's largest count never grows and the chunks
+    with nothing to test come last)."""
+    from diffphong import shadows
+
+    blocks = shadows.image_blocks((5, 6))
+    assert blocks.shape == (4, 16)
+    assert blocks[0].tolist() == [0, 1, 2, 3, 6, 7, 8, 9, 12, 13, 14, 15, 18, 19, 20, 21]
+    assert blocks[1].tolist() == [4, 5, 30, 30, 10, 11, 30, 30, 16, 17, 30, 30, 22, 23, 30, 30]
+    assert blocks[2].tolist() == [24, 25, 26, 27] + [30] * 12
+    assert shadows.image_blocks((7,)) is None
+    rng = np.random.default_rng(5)
+    counts = rng.integers(0, 9, (10, 13, 2)) * (rng.uniform(size=(10, 13, 2)) < 0.6)
+    blocks = shadows.image_blocks(counts.shape)
+    order, work, chunk_max = (np.asarray(a) for a in shadows.by_work(
+        jnp.asarray(counts.reshape(-1), jnp.int32), 64, blocks))
+    flat = counts.reshape(-1)
+    busy = work > 0
+    assert sorted(order[busy].tolist()) == np.flatnonzero(flat).tolist()
+    assert (work[busy] == flat[order[busy]]).all()
+    assert len(order) % 64 == 0 and (chunk_max == work.reshape(-1, 64).max(1)).all()
+    assert (np.diff(chunk_max) <= 0).all()
 
 
 def test_first_guess_of_the_soft_pairs_and_its_settling():
