@@ -110,14 +110,15 @@ def _search_against_formula(points, valid, vertices, faces, bias, width, dtype,
     return must, must & ~found
 
 
-# the float32 cases (the default dtype, whose rounding the slacks are for) run by default;
-# the float64 ones, a second compiled search, in the slow step
-F64 = pytest.mark.slow
+# the float32 cases of two levels (the default dtype, whose rounding the slacks are for) run
+# by default; the float64 ones and those of three levels (each a search compiled of its own,
+# ~15 s cold; the fine sphere below takes three levels by default), in the slow step
+SLOW = pytest.mark.slow
 
 
 @pytest.mark.parametrize("seed, width, dtype, levels", [
-    pytest.param(0, 1e-4, "float64", 2, marks=F64), (1, 1e-3, "float32", 2),
-    (2, 1e-5, "float32", 2), (3, 1e-4, "float32", 3)])
+    pytest.param(0, 1e-4, "float64", 2, marks=SLOW), (1, 1e-3, "float32", 2),
+    (2, 1e-5, "float32", 2), pytest.param(3, 1e-4, "float32", 3, marks=SLOW)])
 def test_search_keeps_every_pair_the_formula_keeps(x64, monkeypatch, seed, width, dtype,
                                                    levels):
     """The search's cheap pre-tests drop no pair of coverage above 1e-4 (float64 formula;
@@ -209,8 +210,8 @@ def _terminator(subdivisions, seed):
 
 
 @pytest.mark.parametrize("subdivisions, seed, width, dtype, levels", [
-    pytest.param(2, 0, 1e-4, "float64", 2, marks=F64), (2, 1, 1e-3, "float32", 2),
-    (2, 2, 1e-4, "float32", 3)])
+    pytest.param(2, 0, 1e-4, "float64", 2, marks=SLOW), (2, 1, 1e-3, "float32", 2),
+    pytest.param(2, 2, 1e-4, "float32", 3, marks=SLOW)])
 def test_search_keeps_the_terminators_pairs(x64, monkeypatch, subdivisions, seed, width,
                                             dtype, levels):
     """At a coarse sphere's terminator, the search keeps every pair of coverage above 1e-4
@@ -252,7 +253,7 @@ def _edge_on(seed, width):
     return points, np.ones(n, bool), vertices, faces.astype(np.int32)
 
 
-@pytest.mark.parametrize("seed, width, dtype", [pytest.param(0, 1e-4, "float64", marks=F64),
+@pytest.mark.parametrize("seed, width, dtype", [pytest.param(0, 1e-4, "float64", marks=SLOW),
                                                 (2, 1e-3, "float32")])
 def test_search_keeps_the_edge_on_pairs(x64, seed, width, dtype):
     """Slivers seen nearly edge-on from the points they shade, at angles on both sides of
