@@ -292,15 +292,21 @@ def _fast_boxes(dirs, margin, xp, grid=GRID, soft=False):
     shrink = 1.0 - SLACK - 4.0 * margin
     pad = SLACK + 4.0 * margin
     face = _major_face(dirs[:, 0], xp)  # (F,)
-    x, y, z = _in_face_frame(dirs, face[:, None], xp)  # (F, 3) each
-    fast = xp.all((z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z), -1)
-    safe = xp.where(fast[:, None], z, 1.0)
-    u, v = x / safe, y / safe
+    # corner by corner, as (F,) arrays (XLA's CPU reductions over a last axis of 3 took 1.4
+    # times as long as these elementwise minima)
+    corners = [_in_face_frame(dirs[:, k], face, xp) for k in range(3)]  # (x, y, z) each
+    fast = True
+    for x, y, z in corners:
+        fast = fast & (z > 0) & (xp.abs(x) <= shrink * z) & (xp.abs(y) <= shrink * z)
+    u = [x / xp.where(fast, z, 1.0) for x, _, z in corners]
+    v = [y / xp.where(fast, z, 1.0) for _, y, z in corners]
+    low = lambda w: xp.minimum(xp.minimum(w[0], w[1]), w[2])  # noqa: E731
+    high = lambda w: xp.maximum(xp.maximum(w[0], w[1]), w[2])  # noqa: E731
+    u0, u1, v0, v1 = low(u), high(u), low(v), high(v)
     if soft:
-        pad = soft_pad(u.min(-1), u.max(-1), v.min(-1), v.max(-1), margin,
-                       1.0 + SLACK + 4.0 * margin, xp)
-    box = (_tile(u.min(-1) - pad, fast, xp, grid), _tile(u.max(-1) + pad, fast, xp, grid),
-           _tile(v.min(-1) - pad, fast, xp, grid), _tile(v.max(-1) + pad, fast, xp, grid))
+        pad = soft_pad(u0, u1, v0, v1, margin, 1.0 + SLACK + 4.0 * margin, xp)
+    box = (_tile(u0 - pad, fast, xp, grid), _tile(u1 + pad, fast, xp, grid),
+           _tile(v0 - pad, fast, xp, grid), _tile(v1 + pad, fast, xp, grid))
     return face, box, fast
 
 
