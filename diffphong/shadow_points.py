@@ -31,23 +31,32 @@ def point_tiles(q: Array, grid: int = GRID) -> Array:
 BLOCK_SIDE = 4
 
 
-def image_blocks(shape: tuple[int, ...], side: int = BLOCK_SIDE) -> np.ndarray | None:
-    """The points of an image-shaped array (H, W, ...: flattened in C order) in blocks of
-    `side` x `side` pixels: a static (blocks, side * side * rest) array of their flat indices,
-    n (the number of points) where a block runs past the image's edge; None where the shape
-    is not an image's (fewer than two axes)."""
+def image_blocks(shape: tuple[int, ...], side: int = BLOCK_SIDE):
+    """The layout (height, width, points a pixel, side) of the `side` x `side` pixel blocks of
+    an image-shaped array of points (H, W, ...: flattened in C order) that `by_work` orders
+    as one (`block_indices`); None where the shape is not an image's (fewer than two axes)."""
     if len(shape) < 2:
         return None
-    h, w, rest = shape[0], shape[1], int(np.prod(shape[2:], dtype=np.int64))
-    n = h * w * rest
-    hp, wp = -(-h // side) * side, -(-w // side) * side
-    grid = np.full((hp, wp, rest), n, np.int32)
-    grid[:h, :w] = np.arange(n, dtype=np.int32).reshape(h, w, rest)
-    return grid.reshape(hp // side, side, wp // side, side, rest).transpose(0, 2, 1, 3, 4) \
-        .reshape(-1, side * side * rest)
+    return int(shape[0]), int(shape[1]), int(np.prod(shape[2:], dtype=np.int64)), side
 
 
-def by_work(counts: Array, chunk: int = CHUNK, blocks: np.ndarray | None = None):
+def block_indices(blocks, xp=jnp):
+    """The flat indices of the points of each block of `blocks` (`image_blocks`), (blocks,
+    side * side * points a pixel), row after row of blocks; n (the number of points) where a
+    block runs past the image's edge. Computed, not stored (a large image's table would be a
+    constant of its program)."""
+    h, w, rest, side = blocks
+    rows, cols = -(-h // side), -(-w // side)
+    size = side * side * rest
+    k = xp.arange(rows * cols * size, dtype=np.int32).reshape(rows * cols, size)
+    block, within = k // size, k % size
+    i = block // cols * side + within // (side * rest)
+    j = block % cols * side + within // rest % side
+    inside = (i < h) & (j < w)
+    return xp.where(inside, (i * w + j) * rest + within % rest, h * w * rest).astype(np.int32)
+
+
+def by_work(counts: Array, chunk: int = CHUNK, blocks: tuple | None = None):
     """Points ordered by their count of candidates, busiest first, padded to whole chunks
     of `chunk`, and each chunk's largest count (0 for the chunks with nothing to test, which
     come last). Given `blocks` (`image_blocks`), whole blocks are ordered by their largest
@@ -61,13 +70,14 @@ def by_work(counts: Array, chunk: int = CHUNK, blocks: np.ndarray | None = None)
                                top, n - 1)
         work = counts[order]
     else:
+        table = block_indices(blocks)
         counts_ext = jnp.concatenate([counts, jnp.zeros((1,), counts.dtype)])
-        top = (1 << max(1, 30 - int(blocks.shape[0] - 1).bit_length())) - 1
-        busiest = jnp.max(counts_ext[blocks], 1)
+        top = (1 << max(1, 30 - int(table.shape[0] - 1).bit_length())) - 1
+        busiest = jnp.max(counts_ext[table], 1)
         _, block_order = _sort_pairs(top - jnp.minimum(busiest, top),
-                                     jnp.arange(blocks.shape[0], dtype=jnp.int32),
-                                     top, blocks.shape[0] - 1)
-        order = jnp.asarray(blocks)[block_order].reshape(-1)
+                                     jnp.arange(table.shape[0], dtype=jnp.int32),
+                                     top, table.shape[0] - 1)
+        order = table[block_order].reshape(-1)
         work = counts_ext[order]
         order = jnp.where(order < n, order, 0)
     chunks = -(-order.shape[0] // chunk)

@@ -42,7 +42,7 @@ from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable a
     SLOTS_PER_POINT, Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces,
     default_bias, distance_bounds, face_boxes, host_needs, pair_count, soft_margin)
 from .shadow_points import (  # noqa: F401
-    by_work, image_blocks, nearer, point_tiles, points_setup)
+    block_indices, by_work, image_blocks, nearer, point_tiles, points_setup)
 from .soft_coverage import coverage_terms, sharpening  # noqa: F401
 from .soft_shadows import soft_visibility  # noqa: F401
 
@@ -102,7 +102,7 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
     """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed;
     the triangles of closed objects (`closed_ranges`) facing away from it are not tested
     (`shadow_faces`). The points are ordered for the loop by blocks where `blocks` gives them
-    (`by_work`, `image_blocks`)."""
+    (`image_blocks`, `by_work`)."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
     capacity = caps[0]

@@ -555,13 +555,13 @@ def test_skipping_far_sides_of_closed_meshes_keeps_every_shadow():
 
 
 def test_points_ordered_by_blocks_of_work():
-    """`image_blocks` by hand on a 5 x 6 image (blocks of 4 x 4, the edge's padded with the
-    point count); `by_work` by blocks lists every point with work exactly once, at its own
-    count, busiest blocks first (so each chunk's largest count never grows and the chunks
-    with nothing to test come last)."""
+    """The blocks' indices by hand on a 5 x 6 image (blocks of 4 x 4, the edge's padded with
+    the point count), the same in JAX as in NumPy; `by_work` by blocks lists every point
+    with work exactly once, at its own count, busiest blocks first (so each chunk's largest
+    count never grows and the chunks with nothing to test come last)."""
     from diffphong import shadows
 
-    blocks = shadows.image_blocks((5, 6))
+    blocks = shadows.block_indices(shadows.image_blocks((5, 6)), np)
     assert blocks.shape == (4, 16)
     assert blocks[0].tolist() == [0, 1, 2, 3, 6, 7, 8, 9, 12, 13, 14, 15, 18, 19, 20, 21]
     assert blocks[1].tolist() == [4, 5, 30, 30, 10, 11, 30, 30, 16, 17, 30, 30, 22, 23, 30, 30]
@@ -570,6 +570,7 @@ def test_points_ordered_by_blocks_of_work():
     rng = np.random.default_rng(5)
     counts = rng.integers(0, 9, (10, 13, 2)) * (rng.uniform(size=(10, 13, 2)) < 0.6)
     blocks = shadows.image_blocks(counts.shape)
+    assert (np.asarray(shadows.block_indices(blocks)) == shadows.block_indices(blocks, np)).all()
     order, work, chunk_max = (np.asarray(a) for a in shadows.by_work(
         jnp.asarray(counts.reshape(-1), jnp.int32), 64, blocks))
     flat = counts.reshape(-1)
