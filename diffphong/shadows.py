@@ -119,8 +119,8 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
     rays = jnp.concatenate([points, direction, (d - bias)[:, None]], 1)[order]
     base_all = first[order]
     # each pair's triangle as its corner and edges, once (not a gather of its face, then of
-    # its corners, at every step), a row a pair (gathered by rows, a step took 0.6 times as
-    # long as from one array a component)
+    # its corners, at every step), a row a pair (gathered by rows, a step took 0.6-0.7 times
+    # as long as from one array a component, in three runs of a micro-benchmark)
     corner, e1, e2 = _edges(list(table[bins.face].T))
     pair_edges = jnp.stack(corner + e1 + e2, 1)  # (pairs, 9)
 
