@@ -20,8 +20,10 @@ What each holds, and its key:
 - `PADDED`: the padded copies of recently rendered meshes (`sizes.pad_mesh`), keyed by the
   identity of the mesh's arrays (JAX arrays and read-only faces cannot change), at most
   `PADDED_MAX` of them: rendering the same mesh again pads nothing.
-- `CLOSED`: whether a concrete face array is a closed mesh (`shadows.closed_objects`), keyed
+- `CLOSED`: whether a concrete face array is a closed mesh (`closed_meshes.is_closed`), keyed
   by its identity like `PADDED`, at most `PADDED_MAX` of them.
+- `CONVEX`: whether a closed mesh of concrete vertices is convex (`closed_meshes.is_convex`),
+  keyed by the identities of its vertex and face arrays, at most `PADDED_MAX` of them.
 - `COMPILE_SPANS`: (start, end, event) of every trace, lowering and backend compile JAX
   reported since something started listening (`listen_for_compiles`: a fit, the command
   line): a fit's `compile_seconds` is their union over its run, and
@@ -37,7 +39,7 @@ from __future__ import annotations
 import os
 from collections import Counter
 
-__all__ = ["CAPACITIES", "CLOSED", "COMPILED", "COMPILE_SPANS", "LEAF_SLOTS", "PADDED", "PROGRAMS",
+__all__ = ["CAPACITIES", "CLOSED", "COMPILED", "CONVEX", "COMPILE_SPANS", "LEAF_SLOTS", "PADDED", "PROGRAMS",
            "PROGRAM_STATS",
            "RESERVED", "TRACE_COUNTS", "backend_compiles_since", "clear_caches",
            "compile_seconds_since", "enable_compile_cache", "listen_for_compiles"]
@@ -52,6 +54,7 @@ LEAF_SLOTS: dict = {}
 COMPILE_SPANS: list = []
 PADDED: dict = {}
 CLOSED: dict = {}
+CONVEX: dict = {}
 PADDED_MAX = 8
 COMPILE_LISTENING: list = []  # [True] once the listener is registered (it stays)
 #: JAX's monitoring events of a compilation (jax.monitoring duration events)
@@ -118,7 +121,7 @@ def clear_caches(jax_caches: bool = False) -> None:
     function in the process (not only diffphong's), which frees the compiled executables.
     Files on disk (JAX's persistent cache, stored programs) are kept."""
     for store in (CAPACITIES, RESERVED, PROGRAMS, COMPILED, LEAF_SLOTS, COMPILE_SPANS, PADDED,
-                  CLOSED):
+                  CLOSED, CONVEX):
         store.clear()
     TRACE_COUNTS.clear()
     for name in PROGRAM_STATS:

@@ -222,6 +222,11 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             CAPACITIES[plain_key] = shadows.first_capacities(
                 plain, caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0,
                                      shadow_near=0))
+    if scene.shadows is not None and scene.shadows.convex:
+        # nor one whose vertices are traced a convex mesh: its key is that of convex 0, whose
+        # shadow rays bin the same pairs
+        unknown = shadows.with_closed(scene, scene.shadows.closed, 0)
+        CAPACITIES.setdefault(capacity_key(unknown), caps)
     return out, caps
 
 

@@ -160,7 +160,9 @@ class Shadows(eqx.Module):
     `near` the pairs of the soft search's nearer binnings (0: `pairs`).
     `closed` (static, set by `render` for hard shadows of concrete meshes): bit i where
     object i's mesh is closed, whose triangles facing away from a light outside it the
-    shadow rays need not test (`closed_meshes.shadow_faces`)."""
+    shadow rays need not test (`closed_meshes.shadow_faces`); `convex` (static, set with
+    it for concrete vertices) where that mesh is also convex (`closed_meshes.is_convex`),
+    whose own triangles the rays from its points need not test."""
     bias: Float[Array, ""]
     width: Float[Array, ""]
     pairs: int = eqx.field(static=True, default=0)
@@ -168,6 +170,7 @@ class Shadows(eqx.Module):
     slots: int = eqx.field(static=True, default=0)
     near: int = eqx.field(static=True, default=0)
     closed: int = eqx.field(static=True, default=0)
+    convex: int = eqx.field(static=True, default=0)
 
 
 class Scene(eqx.Module):

@@ -178,14 +178,15 @@ def phong(scene: Scene, points: Array, normals: Array, view_dirs: Array, object_
 
 def _shaded(scene: Scene, geometry: Geometry, points: Array, normals: Array, object_index: Array,
             valid: Array | None, needs: list, uv: Array | None = None,
-            colors: Array | None = None) -> Array:
+            colors: Array | None = None, faces: Array | None = None) -> Array:
     """`phong` at the points, with each light's visibility where the scene has shadows (the
-    shadow binning's needs appended to `needs`)."""
+    shadow binning's needs appended to `needs`; `faces`: the triangle of each point, where
+    it lies on one)."""
     visibility = None
     if scene.shadows is not None:
         if valid is None:  # every vertex or face centroid
             valid = jnp.ones(points.shape[:-1], bool)
-        visibility, need = shadows.visibilities(scene, geometry, points, valid, normals)
+        visibility, need = shadows.visibilities(scene, geometry, points, valid, normals, faces)
         needs.append(need)
     return phong(scene, points, normals, view_direction(scene.camera, points), object_index,
                  visibility, uv, colors)
@@ -204,7 +205,7 @@ def shade_with_needs(scene: Scene, geometry: Geometry, fragments: Fragments):
         n = safe_normalize(jnp.sum(b * geometry.vertex_normals[corners], -2))
         colours = _shaded(scene, geometry, p, n, obj, fragments.valid, needs,
                           None if uv is None else jnp.sum(b * uv[fragments.face], -2),
-                          None if vc is None else jnp.sum(b * vc[corners], -2))
+                          None if vc is None else jnp.sum(b * vc[corners], -2), fragments.face)
     elif scene.shading == "gouraud" and uv is not None:  # at each face corner: its own uv
         f = geometry.faces
         cc = _shaded(scene, geometry, geometry.vertices[f], geometry.vertex_normals[f],
@@ -222,7 +223,8 @@ def shade_with_needs(scene: Scene, geometry: Geometry, fragments: Fragments):
         normal = safe_normalize(face_normals_unnormalized(geometry.vertices, geometry.faces))
         fc = _shaded(scene, geometry, centroid, normal, geometry.face_object,
                      None, needs, None if uv is None else jnp.mean(uv, axis=1),
-                     None if vc is None else jnp.mean(vc[geometry.faces], axis=1))
+                     None if vc is None else jnp.mean(vc[geometry.faces], axis=1),
+                     jnp.arange(geometry.faces.shape[0]))
         colours = fc[fragments.face]
     return colours, (needs[0] if needs else None)
 

@@ -404,13 +404,19 @@ class Bins(eqx.Module):
     big_face: Array  # (BIG_SLOTS,) the triangles tested by every point, not binned
     big_bound: Array  # (BIG_SLOTS,) their distance bounds
     big_used: Array  # (BIG_SLOTS,) which of the slots hold one
+    group_counts: Array | None = None  # (tiles + 1, columns) per tile, of each group of
+    # triangles (`bin_faces`' groups), the pairs before the group's (a column where the
+    # group does not start at face 0) and the group's own
 
 
 def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
-              soft: bool, grid: int | None = None, keep: Array | None = None) -> Bins:
+              soft: bool, grid: int | None = None, keep: Array | None = None,
+              groups: tuple = ()) -> Bins:
     """Sorted (tile, triangle) pairs of the triangles (corners `dirs` from the light), in
     tiles of `grid` per cube-face side (default `grid_for`); where `keep` (F,) is given,
-    of those it keeps only."""
+    of those it keeps only. For hard shadows, whose tiles list their triangles in the
+    mesh's order, `groups` ((start, end) ranges of triangles) are counted in every tile
+    (`Bins.group_counts`): each one's triangles are a run there, after the pairs before it."""
     num_faces = dirs.shape[0]
     if soft:
         bound = distance_bounds(dirs)
@@ -476,9 +482,17 @@ def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,
     needed = jnp.zeros(num_tiles + 1, jnp.int32).at[tile].add(1, indices_are_sorted=True)
     needed = needed.at[num_tiles].set(0)
     start = (jnp.cumsum(needed) - needed).astype(jnp.int32)
+    group_counts = None
+    if groups and not soft:
+        # per group, the pairs before it (none before the first face) and its own
+        flags = [f for lo, hi in groups
+                 for f in ((rank < lo,) if lo else ()) + ((rank >= lo) & (rank < hi),)]
+        group_counts = jnp.zeros((num_tiles + 1, len(flags)), jnp.int32).at[tile].add(
+            jnp.stack(flags, 1).astype(jnp.int32), indices_are_sorted=True)
     # hard shadows need the bounds of the big triangles only (the tiles' runs are not
     # searched by distance)
     return Bins(start=start, count=needed, face=face_of(rank),
                 bound=bound[rank] if soft else None, needed=total, wide_needed=wide_needed,
                 big_face=face_of(big), big_used=big_used,
-                big_bound=bound[big] if soft else distance_bounds(dirs[big]))
+                big_bound=bound[big] if soft else distance_bounds(dirs[big]),
+                group_counts=group_counts)

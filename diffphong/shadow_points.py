@@ -88,13 +88,14 @@ def by_work(counts: Array, chunk: int = CHUNK, blocks: tuple | None = None):
 
 
 def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, upto=None,
-                 keep=None):
+                 keep=None, groups=()):
     """What both loops need: the bins, each point's direction q and distance d from the
     light, its tile's start, the distance within which a triangle may shade it, which points
     are tested at all, each point's count of candidates: for soft shadows its tile's
     triangles nearer than that distance (`nearer`), or than `upto` (per point, at most that
     distance) where given, for the loop tests no others; for hard ones all its tile's (bins
-    in the mesh's order, `bin_faces`); and the cube map's orientation, in which points and
+    in the mesh's order, `bin_faces`, which counts `groups` in every tile); each point's
+    tile; and the cube map's orientation, in which points and
     triangles are binned (q and d are the world's): for soft shadows `light_frame`, whose
     face centre holds a compact scene; for hard ones (None) the world's axes, whose tiles
     are narrower off a face's centre: turned, the hard ball on the ground at 256x256 took
@@ -104,7 +105,8 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     dirs = tri - light_position
     frame = light_frame(dirs) if soft else None
     turn = (lambda x: x) if frame is None else (lambda x: in_frame(x, frame))  # noqa: E731
-    bins = bin_faces(turn(dirs), margin, capacity, wide_capacity, soft, keep=keep)
+    bins = bin_faces(turn(dirs), margin, capacity, wide_capacity, soft, keep=keep,
+                     groups=groups)
     q = points - light_position
     d = jnp.sqrt(jnp.sum(q * q, -1))
     tile = point_tiles(turn(q), grid_for(tri.shape[0], soft))
@@ -114,7 +116,7 @@ def points_setup(points, valid, light_position, tri, bias, margin, caps, soft, u
     counts = jnp.where(valid, bins.count[tile], 0)
     if soft:
         counts = nearer(bins, first, counts, limit if upto is None else upto(d, limit), capacity)
-    return bins, q, d, first, limit, valid, counts, frame
+    return bins, q, d, first, limit, valid, counts, tile, frame
 
 
 def nearer(bins, first, counts, limit, capacity):

@@ -33,10 +33,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from .closed_meshes import (  # noqa: F401 (reachable as shadows.*)
-    closed_ranges, is_closed, shadow_faces, with_closed)
+    closed_ranges, convex_ranges, is_closed, is_convex, largest, shadow_faces, with_closed)
 from .shadow_binning import (  # noqa: F401 (the light-view binning, reachable as shadows.*)
     BOUND_LEVELS, CHUNK, COVERAGE_LOGIT, COVERAGE_MIN, DEFAULT_SLOTS, GRID, MAX_WIDTH, SLACK,
     SLOTS_PER_POINT, Bins, _corner_ray_hits, _fast_boxes, _major_face, _tile, bin_faces,
@@ -97,27 +97,64 @@ def _big_hits(bins, points, valid, direction, d, limit, bias, table):
     return hit
 
 
+#: at most this many convex objects (the largest) let their points skip their own triangles
+#: (each is two columns of counts a tile: `Bins.group_counts`)
+CONVEX_SLOTS = 4
+
+
+def own_skip(bins, tile, counts, point_faces, front, groups):
+    """Per point, where its tile's run skips the triangles of its own convex object (one of
+    `groups`, (start, end) of its faces, `closed_meshes.is_convex`): the candidates before
+    that object's run and the run's length, 0 where the point's triangle is of no such
+    object or does not clearly face the light (`front`, of `shadow_faces`). A segment from a
+    point of a convex surface to a light in front of its triangle meets the surface nowhere
+    else."""
+    row = bins.group_counts[tile]  # (N, columns): `bin_faces`' groups
+    column = 0
+    split, skip = counts, jnp.zeros_like(counts)
+    facing = front[point_faces] & (counts > 0)  # (the points not tested have no count)
+    for start, end in groups:
+        use = facing & (point_faces >= start) & (point_faces < end)
+        if start:  # the pairs before the group's (none before the first face)
+            split = jnp.where(use, row[:, column], split)
+            column += 1
+        else:
+            split = jnp.where(use, 0, split)
+        skip = jnp.where(use, row[:, column], skip)
+        column += 1
+    return split, skip
+
+
 def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
-                  closed_ranges=(), blocks=None):
+                  closed_ranges=(), blocks=None, point_faces=None, convex_ranges=()):
     """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed;
     the triangles of closed objects (`closed_ranges`) facing away from it are not tested
-    (`shadow_faces`). The points are ordered for the loop by blocks where `blocks` gives them
-    (`image_blocks`, `by_work`)."""
+    (`shadow_faces`), nor, where the points' triangles `point_faces` (N,) are given, those
+    of a point's own convex object (`convex_ranges`, `own_skip`). The points are ordered for
+    the loop by blocks where `blocks` gives them (`image_blocks`, `by_work`)."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
-    bins, q, d, first, limit, valid, counts, _ = points_setup(
+    groups = largest(convex_ranges, CONVEX_SLOTS) if point_faces is not None else ()
+    keep, front = shadow_faces(tri, light_position, closed_ranges, front=True)
+    bins, q, d, first, limit, valid, counts, tile, _ = points_setup(
         points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False,
-        keep=shadow_faces(tri, light_position, closed_ranges))
+        keep=keep, groups=groups)
     table = tri.reshape(-1, 9)
     direction = -q / jnp.where(d > 0, d, 1.0)[:, None]
     big = _big_hits(bins, points, valid, direction, d, limit, bias, table)
+    skipping = bool(groups)
+    if skipping:
+        split, skip = own_skip(bins, tile, counts, point_faces, front, groups)
+        counts = counts - skip
     # a point a big triangle shadows needs no tile test
     order, work, chunk_max = by_work(jnp.where(big, 0, counts), blocks=blocks)
     # the points' rays in that order, as rows (one gather, not one a chunk and component)
     rays = jnp.concatenate([points, direction, (d - bias)[:, None]], 1)[order]
     base_all = first[order]
+    if skipping:
+        split_all, skip_all = split[order], skip[order]
     # each pair's triangle as its corner and edges, once (not a gather of its face, then of
     # its corners, at every step), a row a pair (gathered by rows, a step took 0.6-0.7 times
     # as long as from one array a component, in three runs of a micro-benchmark)
@@ -129,11 +166,17 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
         cnt = jax.lax.dynamic_slice(work, (c * CHUNK,), (CHUNK,))
         base = jax.lax.dynamic_slice(base_all, (c * CHUNK,), (CHUNK,))
         origin, dirn, hi = row[:3], row[3:6], row[6]
+        if skipping:
+            sp = jax.lax.dynamic_slice(split_all, (c * CHUNK,), (CHUNK,))
+            sk = jax.lax.dynamic_slice(skip_all, (c * CHUNK,), (CHUNK,))
 
         def one(state):
             j, acc, _ = state
             live = j < cnt
-            at = jnp.minimum(base + j, capacity - 1)
+            at = base + j
+            if skipping:
+                at = at + jnp.where(j >= sp, sk, 0)
+            at = jnp.minimum(at, capacity - 1)
             w = [pair_edges[at, i] for i in range(9)]
             acc = acc | (live & _edge_hits(origin, dirn, bias, hi, w[0:3], w[3:6], w[6:9]))
             return j + 1, acc, jnp.any(live & ~acc)
@@ -173,16 +216,21 @@ def _capacities(scene, num_faces: int) -> tuple[int, int, int, int]:
 
 
 def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Array, "..."],
-                 normals: Float[Array, "... 3"] | None = None):
+                 normals: Float[Array, "... 3"] | None = None,
+                 faces: Int[Array, "..."] | None = None):
     """Per light, the visibility of `points` (world space, shape (..., 1)), and what the
     shadow binning needed: (pairs, wide, slots, near). Soft visibility in soft mode
     (differentiable), hard elsewhere (0 or 1, no gradient). Given the shading `normals`, a
     point clearly facing away from a light (N.L < -1e-6), whose diffuse and specular terms
-    are 0 whatever its visibility, is not tested: its visibility is 1."""
+    are 0 whatever its visibility, is not tested: its visibility is 1. Given the triangle
+    each point lies on (`faces`, indices into `geometry.faces`), hard shadow rays from a
+    convex object's points facing the light skip its own triangles (`own_skip`)."""
     shadows = scene.shadows
     shape = points.shape[:-1]
     flat, ok_point = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
     pairs_cap, wide_cap, slots, near_cap = _capacities(scene, geometry.faces.shape[0])
+    convex = convex_ranges(scene) if faces is not None and scene.raster.mode != "soft" else ()
+    own = jnp.broadcast_to(faces, shape).reshape(-1).astype(jnp.int32) if convex else None
     out, needs = [], (jnp.int32(0),) * 4
     for light in scene.lights:
         ok = ok_point
@@ -197,7 +245,7 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
         else:
             hit, need = hard_occluded(flat, ok, light.position, geometry.vertices,
                                       geometry.faces, shadows.bias, (pairs_cap, wide_cap),
-                                      closed_ranges(scene), image_blocks(shape))
+                                      closed_ranges(scene), image_blocks(shape), own, convex)
             vis = jnp.where(hit, 0.0, 1.0).astype(points.dtype)
             need = need + (jnp.int32(0), jnp.int32(0))
         needs = tuple(jnp.maximum(a, b) for a, b in zip(needs, need))

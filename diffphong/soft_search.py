@@ -115,7 +115,7 @@ def search(s_points, s_light, s_tri, s_bias, s_width, valid, caps, slots):
     # each triangle of a point's tile from one binning: the level whose distance range (a
     # fraction of the point's distance from the light) holds its distance bound
     cut_of = lambda f: lambda d, limit: jnp.minimum(f * d, limit)  # noqa: E731
-    bins, q_all, d, first, limit, valid, count, frame = points_setup(
+    bins, q_all, d, first, limit, valid, count, _, frame = points_setup(
         s_points, valid, s_light, s_tri, s_bias, margin, shares[0], True,
         upto=cut_of(levels[1][0]))
     all_bins, bases, ends, cuts = [bins], [first], [count], [jnp.zeros_like(d)]
