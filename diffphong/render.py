@@ -146,8 +146,13 @@ def _is_traced(scene: Scene) -> bool:
 def capacity_key(scene: Scene):
     """The key of `caches.CAPACITIES` for a scene: the pytree structure and the leaf shapes
     of the scene padded to its size classes (`sizes.pad_scene`), so meshes of one class
-    share their capacities as they share their program."""
-    leaves, treedef = jax.tree_util.tree_flatten(pad_scene(scene))
+    share their capacities as they share their program. Which meshes are convex
+    (`Shadows.convex`, unknown where the vertices are traced) is left out: the shadow
+    binning bins the same pairs either way."""
+    scene = pad_scene(scene)
+    if scene.shadows is not None and scene.shadows.convex:
+        scene = shadows.with_closed(scene, scene.shadows.closed, 0)
+    leaves, treedef = jax.tree_util.tree_flatten(scene)
     return treedef, tuple(np.shape(x) for x in leaves)
 
 
@@ -222,11 +227,6 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             CAPACITIES[plain_key] = shadows.first_capacities(
                 plain, caps._replace(shadow_pairs=0, shadow_wide=0, shadow_slots=0,
                                      shadow_near=0))
-    if scene.shadows is not None and scene.shadows.convex:
-        # nor one whose vertices are traced a convex mesh: its key is that of convex 0, whose
-        # shadow rays bin the same pairs
-        unknown = shadows.with_closed(scene, scene.shadows.closed, 0)
-        CAPACITIES.setdefault(capacity_key(unknown), caps)
     return out, caps
 
 

@@ -245,6 +245,20 @@ def test_with_closed_marks_the_convex_objects(tmp_path):
     assert none.shadows is None and shadows.with_closed(none) is none
 
 
+def test_capacities_are_shared_whether_a_mesh_is_known_convex_or_not(tmp_path):
+    """The shadow binning bins the same pairs whichever meshes are convex, so a scene whose
+    vertices are traced (no convex mesh known) finds the capacities a concrete render of it
+    sized (or a fit's reserved ones): one `capacity_key` for both marks."""
+    padded = shadows.with_closed(render_module.canonicalize(render_module.pad_scene(
+        _ball_torus_floor(tmp_path))))
+    assert padded.shadows.convex == 0b001
+    off = shadows.with_closed(padded, padded.shadows.closed, 0)
+    assert render_module.capacity_key(padded) == render_module.capacity_key(off)
+    # the closed mask still tells structures apart (its far sides are not binned)
+    plain = shadows.with_closed(padded, 0)
+    assert render_module.capacity_key(plain) != render_module.capacity_key(off)
+
+
 def test_with_closed_under_a_trace_of_the_vertices_marks_no_convex_object(tmp_path):
     """Traced vertices (faces concrete): closed meshes are still known, convex ones not,
     even where the scene came in marked."""
