@@ -24,6 +24,9 @@ What each holds, and its key:
   by its identity like `PADDED`, at most `PADDED_MAX` of them.
 - `CONVEX`: whether a closed mesh of concrete vertices is convex (`closed_meshes.is_convex`),
   keyed by the identities of its vertex and face arrays, at most `PADDED_MAX` of them.
+- `CONVEX_KEYS`: per capacity key of a structure with convex meshes marked, the key without
+  the mark (`render.capacity_key`: a trace of its vertices, which knows no convex mesh,
+  shares the capacities).
 - `COMPILE_SPANS`: (start, end, event) of every trace, lowering and backend compile JAX
   reported since something started listening (`listen_for_compiles`: a fit, the command
   line): a fit's `compile_seconds` is their union over its run, and
@@ -39,7 +42,7 @@ from __future__ import annotations
 import os
 from collections import Counter
 
-__all__ = ["CAPACITIES", "CLOSED", "COMPILED", "CONVEX", "COMPILE_SPANS", "LEAF_SLOTS", "PADDED", "PROGRAMS",
+__all__ = ["CAPACITIES", "CLOSED", "COMPILED", "CONVEX", "CONVEX_KEYS", "COMPILE_SPANS", "LEAF_SLOTS", "PADDED", "PROGRAMS",
            "PROGRAM_STATS",
            "RESERVED", "TRACE_COUNTS", "backend_compiles_since", "clear_caches",
            "compile_seconds_since", "enable_compile_cache", "listen_for_compiles"]
@@ -55,6 +58,7 @@ COMPILE_SPANS: list = []
 PADDED: dict = {}
 CLOSED: dict = {}
 CONVEX: dict = {}
+CONVEX_KEYS: dict = {}
 PADDED_MAX = 8
 COMPILE_LISTENING: list = []  # [True] once the listener is registered (it stays)
 #: JAX's monitoring events of a compilation (jax.monitoring duration events)
@@ -121,7 +125,7 @@ def clear_caches(jax_caches: bool = False) -> None:
     function in the process (not only diffphong's), which frees the compiled executables.
     Files on disk (JAX's persistent cache, stored programs) are kept."""
     for store in (CAPACITIES, RESERVED, PROGRAMS, COMPILED, LEAF_SLOTS, COMPILE_SPANS, PADDED,
-                  CLOSED, CONVEX):
+                  CLOSED, CONVEX, CONVEX_KEYS):
         store.clear()
     TRACE_COUNTS.clear()
     for name in PROGRAM_STATS:

@@ -18,7 +18,7 @@ from jaxtyping import Array, Float
 from . import programs, shadows
 from .binning import binning_needs, counted_capacities
 from .blend import blend_hard, blend_soft
-from .caches import CAPACITIES, RESERVED, TRACE_COUNTS
+from .caches import CAPACITIES, CONVEX_KEYS, RESERVED, TRACE_COUNTS
 from .camera import view_to_screen, world_to_view
 from .clip import clip_faces, unclipped_faces
 from .raster import (MIN_AREA, Capacities, Fragments, RasterStats, capacities_for,
@@ -150,10 +150,14 @@ def capacity_key(scene: Scene):
     (`Shadows.convex`, unknown where the vertices are traced) is left out: the shadow
     binning bins the same pairs either way."""
     scene = pad_scene(scene)
-    if scene.shadows is not None and scene.shadows.convex:
-        scene = shadows.with_closed(scene, scene.shadows.closed, 0)
     leaves, treedef = jax.tree_util.tree_flatten(scene)
-    return treedef, tuple(np.shape(x) for x in leaves)
+    key = treedef, tuple(np.shape(x) for x in leaves)
+    if scene.shadows is not None and scene.shadows.convex:
+        # the key without the mark, kept (rebuilding the scene costs 8 times the key)
+        if key not in CONVEX_KEYS:
+            CONVEX_KEYS[key] = capacity_key(shadows.with_closed(scene, scene.shadows.closed, 0))
+        key = CONVEX_KEYS[key]
+    return key
 
 
 def grow_until_fits(call, caps: Capacities, k: int, key=None, settle=None):
@@ -181,7 +185,8 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
     scene = shadows.with_closed(canonicalize(pad_scene(scene)))
     key = capacity_key(scene)
     k = scene.raster.faces_per_pixel if scene.raster.mode == "soft" else 1
-    known = capacities is not None or key in CAPACITIES
+    unseen = key not in CAPACITIES  # the structure's first render here
+    known = capacities is not None or not unseen
     caps = capacities or CAPACITIES.get(key)
     if caps is None and _is_traced(scene):  # nothing to count: a guess (overflow: an error)
         caps = default_capacities(3 * scene.num_faces, k, True,
@@ -218,9 +223,10 @@ def _run_binned(fn, scene: Scene, capacities: Capacities | None):
             if eqx.is_inexact_array(x) else x, out)
         return out, caps
     out, caps = grow_until_fits(lambda c: fn(scene, c), caps, k, key, settle)
-    if scene.shadows is not None and scene.shadows.closed:
+    if scene.shadows is not None and scene.shadows.closed and unseen:
         # a trace of the structure whose faces are traced cannot tell a closed mesh: its
-        # key is that of closed 0, with the capacities of every triangle binned
+        # key is that of closed 0, with the capacities of every triangle binned (set at the
+        # structure's first render here)
         plain = shadows.with_closed(scene, 0)
         plain_key = capacity_key(plain)
         if plain_key not in CAPACITIES:
