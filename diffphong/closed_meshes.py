@@ -160,6 +160,18 @@ def _cached(cache, arrays, compute):
     return hit[1]
 
 
+def _replaced(module, **fields):
+    """`dataclasses.replace(module, **fields)` for static int fields, without running the
+    Module's __init__ again (equinox's took 0.15 ms a call; every render of a scene with
+    shadows sets its masks on a new canonical copy)."""
+    import copy
+
+    new = copy.copy(module)
+    for name, value in fields.items():
+        object.__setattr__(new, name, value)
+    return new
+
+
 def with_closed(scene, mask: int | None = None, convex: int | None = None):
     """`scene` with `Shadows.closed` set for hard shadows of concrete faces: bit i where
     object i's mesh is closed (`is_closed`, kept per face array in `caches.CLOSED`), and
@@ -167,7 +179,6 @@ def with_closed(scene, mask: int | None = None, convex: int | None = None):
     (vertex, face) arrays in `caches.CONVEX`); to `mask` and `convex` where given (`convex`
     defaults to the scene's, and only closed meshes are marked convex). Scenes without hard
     shadows, or with traced faces and no `mask`, are returned as they are."""
-    import dataclasses
 
     from .caches import CLOSED, CONVEX
 
@@ -175,8 +186,8 @@ def with_closed(scene, mask: int | None = None, convex: int | None = None):
         return scene
     if mask is not None:
         convex = scene.shadows.convex if convex is None else convex
-        return dataclasses.replace(scene, shadows=dataclasses.replace(
-            scene.shadows, closed=mask, convex=convex & mask))
+        return _replaced(scene, shadows=_replaced(scene.shadows, closed=mask,
+                                                  convex=convex & mask))
     faces = [o.mesh.faces for o in scene.objects]
     if any(isinstance(f, jax.core.Tracer) for f in faces):
         return scene
@@ -191,5 +202,4 @@ def with_closed(scene, mask: int | None = None, convex: int | None = None):
             convex |= 1 << i
     if (closed, convex) == (scene.shadows.closed, scene.shadows.convex):
         return scene
-    return dataclasses.replace(scene, shadows=dataclasses.replace(scene.shadows, closed=closed,
-                                                                  convex=convex))
+    return _replaced(scene, shadows=_replaced(scene.shadows, closed=closed, convex=convex))
