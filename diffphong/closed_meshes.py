@@ -77,7 +77,7 @@ def is_convex(vertices, faces) -> bool:
     return bool(np.max(angles[used]) <= 2.0 * np.pi * (1.0 + 1e-9))
 
 
-def shadow_faces(tri, light, closed_ranges, xp=jnp, front=False):
+def shadow_faces(tri, light, closed_ranges, xp=jnp, front=False, convex_ranges=()):
     """Which triangles (world corners `tri` (F, 3, 3)) the hard shadow rays of a point light
     need to test: all but those of a closed object (`closed_ranges`: (start, end) of its
     faces, `is_closed`) that face away from a light outside it. A segment from any point to
@@ -85,7 +85,9 @@ def shadow_faces(tri, light, closed_ranges, xp=jnp, front=False):
     triangle facing the light, which stays. The light is outside where the winding number of
     the surface around it (the sum of its triangles' solid angles over 4 pi: 0 outside, +-1
     inside) is below 1/4; the surface's orientation is the sign of its volume; a triangle
-    faces away where N . (light - corner) < -1e-6 |N| |light - corner|. None for no range.
+    faces away where N . (light - corner) < -1e-6 |N| |light - corner|. For a convex object
+    (one of `convex_ranges`, `is_convex`) the light is outside where some triangle faces it
+    (N . (light - corner) > 1e-6 |N| |light - corner|): no solid angles. None for no range.
     With `front`, also which triangles of those objects face the light (N . (light -
     corner) > FRONT_COSINE |N| |light - corner|, outward N), for `shadows.own_skip`."""
     if not closed_ranges:
@@ -98,15 +100,19 @@ def shadow_faces(tri, light, closed_ranges, xp=jnp, front=False):
         t = tri[start:end] - light
         a, b, c = t[:, 0], t[:, 1], t[:, 2]
         det = xp.sum(a * xp.cross(b, c), -1)  # 6 x the signed volume of (light, a, b, c)
-        la, lb, lc = (xp.sqrt(xp.sum(w * w, -1)) for w in (a, b, c))
-        den = la * lb * lc + xp.sum(a * b, -1) * lc + xp.sum(a * c, -1) * lb \
-            + xp.sum(b * c, -1) * la
-        solid = xp.where(det != 0, 2.0 * xp.arctan2(det, den), 0.0)  # Van Oosterom-Strackee
-        outside = xp.abs(xp.sum(solid) / (4.0 * np.pi)) < 0.25
+        la = xp.sqrt(xp.sum(a * a, -1))
         volume = xp.sum(det)
         normal = xp.cross(b - a, c - a)
         facing = -xp.sum(normal * a, -1) * xp.sign(volume)
         scale = xp.sqrt(xp.sum(normal * normal, -1)) * la
+        if (start, end) in convex_ranges:  # in front of a triangle's plane: outside
+            outside = xp.any(facing > 1e-6 * scale)
+        else:
+            lb, lc = (xp.sqrt(xp.sum(w * w, -1)) for w in (b, c))
+            den = la * lb * lc + xp.sum(a * b, -1) * lc + xp.sum(a * c, -1) * lb \
+                + xp.sum(b * c, -1) * la
+            solid = xp.where(det != 0, 2.0 * xp.arctan2(det, den), 0.0)  # Van Oosterom-Strackee
+            outside = xp.abs(xp.sum(solid) / (4.0 * np.pi)) < 0.25
         pieces.append(~(outside & (volume != 0) & (facing < -1e-6 * scale)))
         fronts.append((volume != 0) & (facing > FRONT_COSINE * scale))
         at = end

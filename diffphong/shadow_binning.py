@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .closed_meshes import shadow_faces
+from .closed_meshes import convex_ranges, shadow_faces
 from .raster import _sort_pairs
 
 
@@ -347,12 +347,14 @@ def host_needs(scene, vertices: np.ndarray, faces: np.ndarray,
                 enumerate(zip(soft_levels(faces.shape[0]), SOFT_SHARES))] \
         if soft else [(0.0, grid_for(faces.shape[0], False), (0, 1))]
     pairs = wide = near = 0
+    convex = convex_ranges(scene) if closed_ranges and not soft else ()
     for light, (margin, grid, (nearer, share)) in itertools.product(scene.lights, binnings):
         position = np.asarray(light.position, np.float64)
         dirs = vertices[faces] - position
         if soft:  # the soft search's cube map (`points_setup`)
             dirs = in_frame(dirs, light_frame(dirs, np))
-        keep = None if soft else shadow_faces(vertices[faces], position, closed_ranges, np)
+        keep = None if soft else shadow_faces(vertices[faces], position, closed_ranges, np,
+                                              convex_ranges=convex)
         keep = np.ones(faces.shape[0], bool) if keep is None else keep
         _, box, fast = _fast_boxes(dirs, margin, np, grid, soft)
         wide_faces = ~fast & keep
@@ -404,9 +406,8 @@ class Bins(eqx.Module):
     big_face: Array  # (BIG_SLOTS,) the triangles tested by every point, not binned
     big_bound: Array  # (BIG_SLOTS,) their distance bounds
     big_used: Array  # (BIG_SLOTS,) which of the slots hold one
-    group_counts: Array | None = None  # (tiles + 1, columns) per tile, of each group of
-    # triangles (`bin_faces`' groups), the pairs before the group's (a column where the
-    # group does not start at face 0) and the group's own
+    group_counts: Array | None = None  # (tiles + 1, columns): per tile and group (`bin_faces`),
+    # the pairs before the group's (where it does not start at face 0) and the group's own
 
 
 def bin_faces(dirs: Array, margin: Array, capacity: int, wide_capacity: int,

@@ -129,15 +129,17 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
                   closed_ranges=(), blocks=None, point_faces=None, convex_ranges=()):
     """Occlusion (N,) bool of the points' rays to the light, and the (pairs, wide) needed;
     the triangles of closed objects (`closed_ranges`) facing away from it are not tested
-    (`shadow_faces`), nor, where the points' triangles `point_faces` (N,) are given, those
-    of a point's own convex object (`convex_ranges`, `own_skip`). The points are ordered for
+    (`shadow_faces`; convex ones, `convex_ranges`, need no solid angles there), nor, where
+    the points' triangles `point_faces` (N,) are given, those of a point's own convex object
+    (`own_skip`). The points are ordered for
     the loop by blocks where `blocks` gives them (`image_blocks`, `by_work`)."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
     tri = vertices[faces]  # (F, 3, 3)
     groups = largest(convex_ranges, CONVEX_SLOTS) if point_faces is not None else ()
-    keep, front = shadow_faces(tri, light_position, closed_ranges, front=True)
+    keep, front = shadow_faces(tri, light_position, closed_ranges, front=True,
+                               convex_ranges=convex_ranges)
     bins, q, d, first, limit, valid, counts, tile, _ = points_setup(
         points, valid, light_position, tri, bias, jnp.zeros((), points.dtype), caps, False,
         keep=keep, groups=groups)
@@ -229,8 +231,9 @@ def visibilities(scene, geometry, points: Float[Array, "... 3"], valid: Bool[Arr
     shape = points.shape[:-1]
     flat, ok_point = points.reshape(-1, 3), jnp.broadcast_to(valid, shape).reshape(-1)
     pairs_cap, wide_cap, slots, near_cap = _capacities(scene, geometry.faces.shape[0])
-    convex = convex_ranges(scene) if faces is not None and scene.raster.mode != "soft" else ()
-    own = jnp.broadcast_to(faces, shape).reshape(-1).astype(jnp.int32) if convex else None
+    convex = convex_ranges(scene) if scene.raster.mode != "soft" else ()
+    own = jnp.broadcast_to(faces, shape).reshape(-1).astype(jnp.int32) \
+        if convex and faces is not None else None
     out, needs = [], (jnp.int32(0),) * 4
     for light in scene.lights:
         ok = ok_point

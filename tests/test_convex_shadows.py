@@ -608,3 +608,27 @@ def test_rendered_phong_with_the_convex_skip_matches_the_reference(tmp_path):
 @pytest.mark.parametrize("shading", ["phong", "flat"])
 def test_rendered_with_and_without_the_convex_skip(tmp_path, shading):
     _check_render(tmp_path, shading, forced_off=True)
+
+
+def test_a_convex_objects_far_sides_found_without_solid_angles():
+    """A light is outside a convex object where it is in front of one of its triangles'
+    planes: the far sides `shadow_faces` skips are then those the winding number finds, for
+    lights outside (some skipped) and inside (none), in NumPy and JAX, either orientation;
+    on a face or at a vertex none is skipped (the winding number rounds either way there,
+    whose light lies in a triangle's plane)."""
+    for mesh in (icosphere(2), _reversed(icosphere(2))):
+        v, f = (np.asarray(a) for a in mesh)
+        tri = v[f]
+        whole = ((0, len(f)),)
+        centroid = tri[7].mean(0)
+        lights = {"outside": [2.0, 0.1, 0.0], "outside-near": centroid * 1.01,
+                  "inside": [0.1, -0.2, 0.3], "on-a-face": centroid, "at-a-vertex": v[0]}
+        for name, light in lights.items():
+            for xp in (np, jnp):
+                winding = np.asarray(closed_meshes.shadow_faces(
+                    xp.asarray(tri), xp.asarray(light), whole, xp))
+                convex = np.asarray(closed_meshes.shadow_faces(
+                    xp.asarray(tri), xp.asarray(light), whole, xp, convex_ranges=whole))
+                assert convex.all() == (name not in ("outside", "outside-near")), name
+                if name not in ("on-a-face", "at-a-vertex"):
+                    assert np.array_equal(winding, convex), (name, xp.__name__)

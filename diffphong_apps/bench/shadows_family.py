@@ -1,8 +1,9 @@
 """What shadows cost (issue 19's targets): the 256x256 frame of the 20,480-face sphere on a
 ground plane (two triangles) under one light, hard with and without shadows (target: at most
-1.5x; and with the sphere dented, not convex, whose points then test its own triangles), and soft forward+backward with and without them (target: at most 2x; measured at
-64x64 and 1,280 faces, and in the full run at the hard row's size, see `run`). Measured side by side (`time_interleaved`), compilation
-excluded."""
+1.5x; and with the sphere dented, not convex, whose points then test its own triangles), and
+soft forward+backward with and without them (target: at most 2x; measured at 64x64 and 1,280
+faces, and in the full run at the hard row's size, see `run`). Measured side by side
+(`time_interleaved`), compilation excluded."""
 
 from __future__ import annotations
 
