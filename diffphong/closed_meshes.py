@@ -70,7 +70,10 @@ def is_convex(vertices, faces) -> bool:
     # trimesh's projections: the far corner of one face of each adjacent pair on the other's
     # unit normal (by winding); outward is that normal times the sign of the volume
     depth = mesh.face_adjacency_projections * np.sign(volume)
-    if depth.size == 0 or np.max(depth) > CONVEX_TOLERANCE * size:
+    if depth.size == 0 or not np.all(np.isfinite(depth)) or \
+            np.max(depth) > CONVEX_TOLERANCE * size:
+        return False
+    if np.min(mesh.area_faces) <= 1e-12 * size * size:  # a face without a plane to test
         return False
     angles = np.bincount(f.reshape(-1), weights=mesh.face_angles.reshape(-1),
                          minlength=v.shape[0])
