@@ -519,6 +519,7 @@ def _check_runs(fn, points, point_faces, light, owners, tri):
     return skip, facing, valid, np.isin(point_faces, big)
 
 
+@pytest.mark.slow  # ~8 s cold; the brute-force test above is the default run's
 def test_own_skip_skips_the_own_convex_objects_run_only():
     """`own_skip` (with `hard_occluded`'s groups: the 4 largest convex objects) against the
     tiles' pair lists, and by hand: the lit faces of the ball and of the other skipping
