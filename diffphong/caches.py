@@ -42,8 +42,8 @@ from __future__ import annotations
 import os
 from collections import Counter
 
-__all__ = ["CAPACITIES", "CLOSED", "COMPILED", "CONVEX", "CONVEX_KEYS", "COMPILE_SPANS", "LEAF_SLOTS", "PADDED", "PROGRAMS",
-           "PROGRAM_STATS",
+__all__ = ["CAPACITIES", "CLOSED", "COMPILED", "CONVEX", "CONVEX_KEYS", "COMPILE_SPANS",
+           "LEAF_SLOTS", "PADDED", "PROGRAMS", "PROGRAM_STATS",
            "RESERVED", "TRACE_COUNTS", "backend_compiles_since", "clear_caches",
            "compile_seconds_since", "enable_compile_cache", "listen_for_compiles"]
 

@@ -188,7 +188,6 @@ def with_closed(scene, mask: int | None = None, convex: int | None = None):
     (vertex, face) arrays in `caches.CONVEX`); to `mask` and `convex` where given (`convex`
     defaults to the scene's, and only closed meshes are marked convex). Scenes without hard
     shadows, or with traced faces and no `mask`, are returned as they are."""
-
     from .caches import CLOSED, CONVEX
 
     if scene.shadows is None or scene.raster.mode == "soft":

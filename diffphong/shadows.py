@@ -131,8 +131,8 @@ def hard_occluded(points, valid, light_position, vertices, faces, bias, caps,
     the triangles of closed objects (`closed_ranges`) facing away from it are not tested
     (`shadow_faces`; convex ones, `convex_ranges`, need no solid angles there), nor, where
     the points' triangles `point_faces` (N,) are given, those of a point's own convex object
-    (`own_skip`). The points are ordered for
-    the loop by blocks where `blocks` gives them (`image_blocks`, `by_work`)."""
+    (`own_skip`). The points are ordered for the loop by blocks where `blocks` gives them
+    (`image_blocks`, `by_work`)."""
     points, light_position, vertices, bias = (jax.lax.stop_gradient(a) for a in
                                               (points, light_position, vertices, bias))
     capacity = caps[0]
